@@ -1,0 +1,40 @@
+# The two commands of the README:  `make demo`  and  `make test`.
+# Both create .venv on first use (one pip command, so the resolver cannot upgrade numpy).
+
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.mvsa-splat-installed
+
+# torch/torchvision first in the same resolve: on this machine class pip takes them from local
+# files; open3d 0.20.0 needs the system libusb and its ScalableTSDFVolume returns empty meshes.
+PIP_REQUIREMENTS := torch==2.14.1 torchvision==0.29.1 nerfstudio==1.1.5 open3d==0.19.0 \
+	"numpy<2" "pandas<3" trimesh opencv-python-headless scikit-image pytest
+
+.PHONY: demo test setup system-deps clean-venv
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@$(MAKE) --no-print-directory system-deps
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade "pip>=23"
+	$(PY) -m pip install $(PIP_REQUIREMENTS) -e .
+	touch $@
+
+# Shared libraries open3d's wheel links against (absent on minimal Debian images).
+system-deps:
+	@if ! ldconfig -p | grep -q libgomp.so.1 || ! ldconfig -p | grep -q libGL.so.1; then \
+		if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+			apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libgomp1 libgl1 libegl1 >/dev/null; \
+		else echo "open3d needs libgomp1 and libgl1: install them with your package manager"; fi; \
+	fi
+
+demo: $(STAMP)
+	$(PY) -m mvsa_splat demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q
+
+clean-venv:
+	rm -rf $(VENV)
