@@ -1,0 +1,443 @@
+"""`mvsa_splat compare`: how close reconstructed meshes are to a reference mesh.
+
+Protocol (the ScanNet / TransformerFusion evaluation that MVSAnywhere reports: 200k points, 5 cm):
+
+* Each mesh (the reference and every prediction) is sampled uniformly by area: ``samples`` points
+  (default 200,000), each with the normal of the triangle it lies on. The sampling is seeded and
+  uses the same seed for every mesh, so two identical meshes give identical samples.
+* Nearest-neighbour distances between the two point sets, both ways (k-d trees):
+  ``d_pred`` = for each prediction sample, the distance to the nearest reference sample;
+  ``d_ref`` = for each reference sample, the distance to the nearest prediction sample.
+* **accuracy** = mean(d_pred) (lower is better: is what was built where it should be?);
+  **completion** = mean(d_ref) (lower is better: is everything that should be there built?);
+  **chamfer** = (accuracy + completion) / 2;
+  **precision** = fraction of d_pred < threshold; **recall** = fraction of d_ref < threshold;
+  **fscore** = 2 * precision * recall / (precision + recall) (0 when both are 0);
+  **normal_consistency** = mean over both directions of mean |cos| between a sample's normal and
+  its nearest neighbour's normal (1 = parallel surfaces; the absolute value ignores orientation).
+* All distances and the threshold are in **capture units** (the units of the reference mesh and
+  the capture's poses). The default threshold 0.05 is 5 cm only for a metric capture; for another
+  scale pass ``--threshold`` = 0.05 m / (metres per unit).
+* ``--align icp`` first registers each prediction to the reference by point-to-point ICP of its
+  samples to the reference samples (Open3D; rigid, no scale); the transform and fit are reported
+  in ``settings.json``.
+* ``--cull-to-views CAPTURE`` keeps only samples seen by at least one of the capture's cameras:
+  in front of it, projecting inside its image, and not occluded by the reference mesh (a ray from
+  the camera centre towards the sample must not hit the reference mesh more than ``cull_margin``
+  before the sample). Applied to reference and prediction samples alike, so that surfaces no
+  camera saw count neither as incomplete nor as inaccurate.
+
+Outputs in ``--report DIR``: ``metrics.json`` = ``{label: {accuracy, completion, chamfer,
+precision, recall, fscore, normal_consistency}}`` (floats, capture units), ``settings.json`` (the
+settings, units, per-mesh sample counts and alignments), ``report.md`` / ``report.html`` (see
+``mvsa_splat.report``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from mvsa_splat.mesh_render import PinholeView
+
+METRIC_NAMES = ("accuracy", "completion", "chamfer", "precision", "recall", "fscore", "normal_consistency")
+
+
+class MeshFileError(ValueError):
+    """A mesh file that cannot be used (missing, unreadable, empty, NaN)."""
+
+
+class CullingError(ValueError):
+    """Visibility culling left nothing to compare."""
+
+
+@dataclass
+class SurfaceSamples:
+    points: np.ndarray  # [N, 3] float64
+    normals: np.ndarray  # [N, 3] unit
+
+
+@dataclass
+class MeshMetrics:
+    accuracy: float
+    completion: float
+    chamfer: float
+    precision: float
+    recall: float
+    fscore: float
+    normal_consistency: float
+
+
+@dataclass
+class MeshComparison:
+    """One prediction against the reference: metrics, the distance arrays behind them, the mesh."""
+
+    label: str
+    path: Path
+    metrics: MeshMetrics
+    dist_pred_to_ref: np.ndarray  # [Np] float32
+    dist_ref_to_pred: np.ndarray  # [Nr] float32
+    mesh: o3d.geometry.TriangleMesh  # aligned when ICP was used
+    alignment: dict | None = None
+
+
+# ---------------------------------------------------------------------------------------- meshes
+
+
+def load_mesh(path: str | Path) -> o3d.geometry.TriangleMesh:
+    """Read a triangle mesh; a clear error naming the file when it is missing, unreadable or empty."""
+    path = Path(path)
+    if not path.is_file():
+        raise MeshFileError(f"{path}: mesh file not found")
+    mesh = o3d.io.read_triangle_mesh(str(path))
+    if len(mesh.triangles) == 0:
+        raise MeshFileError(
+            f"{path}: no triangles (unreadable, empty or a point cloud); give a triangle mesh (.ply/.obj/.off/.stl)"
+        )
+    vertices = np.asarray(mesh.vertices)
+    if not np.isfinite(vertices).all():
+        raise MeshFileError(f"{path}: vertices contain NaN or inf")
+    if triangle_areas(vertices, np.asarray(mesh.triangles)).sum() <= 0:
+        raise MeshFileError(f"{path}: all triangles are degenerate (zero area)")
+    return mesh
+
+
+def triangle_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    tri = vertices[triangles]  # [F, 3, 3]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def sample_surface(vertices: np.ndarray, triangles: np.ndarray, count: int, seed: int = 0) -> SurfaceSamples:
+    """``count`` points uniform by area over the mesh, each with its triangle's unit normal."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    triangles = np.asarray(triangles, dtype=np.int64)
+    areas = triangle_areas(vertices, triangles)
+    if areas.sum() <= 0:
+        raise MeshFileError("cannot sample a mesh with zero area")
+    rng = np.random.default_rng(seed)
+    faces = rng.choice(len(triangles), size=count, p=areas / areas.sum())  # [N]
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    weights = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)  # [N, 3] uniform on the triangle
+    tri = vertices[triangles[faces]]  # [N, 3, 3]
+    points = np.einsum("nk,nkc->nc", weights, tri)
+    normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+    return SurfaceSamples(points, normals)
+
+
+def sample_mesh(mesh: o3d.geometry.TriangleMesh, count: int, seed: int = 0) -> SurfaceSamples:
+    return sample_surface(np.asarray(mesh.vertices), np.asarray(mesh.triangles), count, seed)
+
+
+def raycasting_scene(mesh: o3d.geometry.TriangleMesh) -> o3d.t.geometry.RaycastingScene:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    return scene
+
+
+# --------------------------------------------------------------------------------------- metrics
+
+
+def compute_metrics(
+    pred: SurfaceSamples, ref: SurfaceSamples, threshold: float, ref_tree: cKDTree | None = None
+) -> tuple[MeshMetrics, np.ndarray, np.ndarray]:
+    """Metrics of ``pred`` against ``ref`` (definitions in the module docstring).
+
+    Returns (metrics, d_pred [Np], d_ref [Nr])."""
+    if len(pred.points) == 0 or len(ref.points) == 0:
+        raise CullingError("nothing to compare: a sample set is empty")
+    ref_tree = cKDTree(ref.points) if ref_tree is None else ref_tree
+    d_pred, nn_in_ref = ref_tree.query(pred.points, k=1)
+    d_ref, nn_in_pred = cKDTree(pred.points).query(ref.points, k=1)
+    precision = float(np.mean(d_pred < threshold))
+    recall = float(np.mean(d_ref < threshold))
+    cos_pred = np.abs(np.einsum("ij,ij->i", pred.normals, ref.normals[nn_in_ref]))
+    cos_ref = np.abs(np.einsum("ij,ij->i", ref.normals, pred.normals[nn_in_pred]))
+    accuracy, completion = float(d_pred.mean()), float(d_ref.mean())
+    metrics = MeshMetrics(
+        accuracy=accuracy,
+        completion=completion,
+        chamfer=0.5 * (accuracy + completion),
+        precision=precision,
+        recall=recall,
+        fscore=fscore(precision, recall),
+        normal_consistency=float(0.5 * (cos_pred.mean() + cos_ref.mean())),
+    )
+    return metrics, d_pred.astype(np.float32), d_ref.astype(np.float32)
+
+
+def fscore(precision: float | np.ndarray, recall: float | np.ndarray) -> float | np.ndarray:
+    p, r = np.asarray(precision, float), np.asarray(recall, float)
+    f = np.where(p + r > 0, 2.0 * p * r / np.maximum(p + r, 1e-30), 0.0)
+    return float(f) if f.ndim == 0 else f
+
+
+def fscore_curve(d_pred: np.ndarray, d_ref: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """F-score at each threshold [T] from the two distance arrays."""
+    precision = np.searchsorted(np.sort(d_pred), thresholds, side="left") / len(d_pred)
+    recall = np.searchsorted(np.sort(d_ref), thresholds, side="left") / len(d_ref)
+    return fscore(precision, recall)
+
+
+# ------------------------------------------------------------------------- alignment and culling
+
+
+def icp_align(
+    source: np.ndarray, target: np.ndarray, max_distance: float, max_points: int = 50_000, seed: int = 0
+) -> tuple[np.ndarray, float, float]:
+    """Rigid point-to-point ICP of ``source`` points onto ``target`` (Open3D).
+
+    Returns (target_T_source [4, 4], fitness, inlier_rmse)."""
+    rng = np.random.default_rng(seed)
+
+    def cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+        if len(points) > max_points:
+            points = points[rng.choice(len(points), max_points, replace=False)]
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+
+    result = o3d.pipelines.registration.registration_icp(
+        cloud(source),
+        cloud(target),
+        max_distance,
+        np.eye(4),
+        o3d.pipelines.registration.TransformationEstimationPointToPoint(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=100),
+    )
+    return np.asarray(result.transformation).copy(), float(result.fitness), float(result.inlier_rmse)
+
+
+def transform_samples(samples: SurfaceSamples, pose: np.ndarray) -> SurfaceSamples:
+    return SurfaceSamples(samples.points @ pose[:3, :3].T + pose[:3, 3], samples.normals @ pose[:3, :3].T)
+
+
+def visible_mask(
+    points: np.ndarray, views: Sequence[PinholeView], occluder: o3d.t.geometry.RaycastingScene, margin: float
+) -> np.ndarray:
+    """bool [N]: seen by at least one view (in front, inside the image, not hidden by ``occluder``
+    by more than ``margin`` in front of the point)."""
+    seen = np.zeros(len(points), dtype=bool)
+    for view in views:
+        todo = np.flatnonzero(~seen)
+        if len(todo) == 0:
+            break
+        cam_T_world = np.linalg.inv(view.world_T_cam)
+        cam = points[todo] @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]  # [n, 3] OpenCV frame
+        z = cam[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pix = cam @ view.K.T
+            u, v = pix[:, 0] / z, pix[:, 1] / z
+        inside = (z > 0) & (u >= 0) & (u < view.width) & (v >= 0) & (v < view.height)
+        candidates = todo[inside]
+        if len(candidates) == 0:
+            continue
+        centre = view.world_T_cam[:3, 3]
+        dirs = points[candidates] - centre  # t = 1 at the point
+        rays = np.concatenate([np.broadcast_to(centre, dirs.shape), dirs], axis=1).astype(np.float32)
+        t_hit = occluder.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        length = np.linalg.norm(dirs, axis=1)
+        unoccluded = t_hit >= 1.0 - margin / np.maximum(length, 1e-30)
+        seen[candidates[unoccluded]] = True
+    return seen
+
+
+def views_from_capture(path: str | Path) -> list[PinholeView]:
+    """The cameras of a capture (any layout ``mvsa_splat.captures.load_capture`` reads)."""
+    from mvsa_splat.captures import load_capture
+
+    capture = load_capture(Path(path))
+    return [
+        PinholeView(
+            np.asarray(f.K, dtype=np.float64), np.asarray(f.world_T_cam, dtype=np.float64), int(f.width), int(f.height)
+        )
+        for f in capture.frames
+    ]
+
+
+def camera_up(views: Sequence[PinholeView]) -> np.ndarray:
+    """The mean world 'up' of the cameras (OpenCV -y), a good vertical for rendering."""
+    up = -np.mean([v.world_T_cam[:3, 1] for v in views], axis=0)
+    norm = np.linalg.norm(up)
+    return up / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
+
+
+# -------------------------------------------------------------------------------------- pipeline
+
+
+@dataclass
+class CompareConfig:
+    """Compare meshes with a reference mesh and write a report (metrics in capture units)."""
+
+    reference: Path
+    """Reference (ground-truth) mesh."""
+    meshes: tuple[Path, ...]
+    """Meshes to evaluate."""
+    report: Path
+    """Output folder for metrics.json, settings.json, report.md, report.html and pictures."""
+    labels: tuple[str, ...] = ()
+    """One label per mesh (default: the file names without extension)."""
+    threshold: float = 0.05
+    """Distance threshold of precision / recall / F-score, in capture units (0.05 = 5 cm at metric scale)."""
+    samples: int = 200_000
+    """Surface samples per mesh."""
+    align: Literal["none", "icp"] = "none"
+    """Register each mesh to the reference first (rigid point-to-point ICP)."""
+    icp_max_distance: float | None = None
+    """ICP correspondence distance in capture units (default 10 x threshold)."""
+    cull_to_views: Path | None = None
+    """Capture whose cameras define what counts: samples no camera saw are ignored."""
+    cull_margin: float | None = None
+    """Occlusion tolerance of the culling, capture units (default: the threshold)."""
+    seed: int = 0
+    """Seed of the surface sampling (the same for every mesh)."""
+    render: bool = True
+    """Write error-coloured renderings (CPU ray casting)."""
+    render_size: tuple[int, int] = (320, 240)
+    """Width and height of each rendering."""
+    up: tuple[float, float, float] | None = None
+    """World up direction for the renderings (default: the cameras' mean up with --cull-to-views, else +z)."""
+
+
+def default_labels(paths: Sequence[Path]) -> list[str]:
+    labels: list[str] = []
+    for p in paths:
+        label, n = Path(p).stem, 2
+        while label in labels:
+            label, n = f"{Path(p).stem}-{n}", n + 1
+        labels.append(label)
+    return labels
+
+
+def compare_meshes(config: CompareConfig, log=print) -> tuple[list[MeshComparison], dict]:
+    """Run the comparison; returns the per-mesh results and the settings dict."""
+    labels = list(config.labels) if config.labels else default_labels(config.meshes)
+    if len(labels) != len(config.meshes):
+        raise ValueError(f"--labels: got {len(labels)} labels for {len(config.meshes)} meshes; give one per mesh")
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"--labels: labels must be unique, got {labels}")
+    if config.threshold <= 0 or config.samples <= 0:
+        raise ValueError("--threshold and --samples must be positive")
+    margin = config.threshold if config.cull_margin is None else config.cull_margin
+    reference = load_mesh(config.reference)
+    meshes = [load_mesh(p) for p in config.meshes]  # fail early on a bad file
+    ref_samples = sample_mesh(reference, config.samples, config.seed)
+    views: list[PinholeView] = []
+    ref_scene = None
+    if config.cull_to_views is not None:
+        views = views_from_capture(config.cull_to_views)
+        ref_scene = raycasting_scene(reference)
+        keep = visible_mask(ref_samples.points, views, ref_scene, margin)
+        if not keep.any():
+            raise CullingError(f"{config.reference}: no reference sample is seen by the cameras of {config.cull_to_views}")
+        ref_samples = SurfaceSamples(ref_samples.points[keep], ref_samples.normals[keep])
+        log(f"culling: {keep.mean():.1%} of the reference samples are seen by {len(views)} cameras")
+    ref_tree = cKDTree(ref_samples.points)
+    results, per_mesh = [], {}
+    for label, path, mesh in zip(labels, config.meshes, meshes):
+        start = time.perf_counter()
+        samples = sample_mesh(mesh, config.samples, config.seed)
+        alignment = None
+        if config.align == "icp":
+            max_distance = config.icp_max_distance or 10.0 * config.threshold
+            pose, fitness, rmse = icp_align(samples.points, ref_samples.points, max_distance, seed=config.seed)
+            samples = transform_samples(samples, pose)
+            mesh = o3d.geometry.TriangleMesh(mesh).transform(pose)
+            alignment = {"ref_T_mesh": pose.tolist(), "fitness": fitness, "inlier_rmse": rmse, "max_distance": max_distance}
+        sampled = len(samples.points)
+        if ref_scene is not None:
+            keep = visible_mask(samples.points, views, ref_scene, margin)
+            if not keep.any():
+                raise CullingError(f"{path}: no sample of this mesh is seen by the cameras of {config.cull_to_views}")
+            samples = SurfaceSamples(samples.points[keep], samples.normals[keep])
+        metrics, d_pred, d_ref = compute_metrics(samples, ref_samples, config.threshold, ref_tree)
+        results.append(MeshComparison(label, Path(path), metrics, d_pred, d_ref, mesh, alignment))
+        per_mesh[label] = {"path": str(path), "samples": sampled, "samples_compared": len(samples.points), "alignment": alignment}
+        log(f"{label}: F={metrics.fscore:.3f} chamfer={metrics.chamfer:.4g} ({time.perf_counter() - start:.1f} s)")
+    up = config.up
+    if up is None:
+        up = tuple(camera_up(views)) if views else (0.0, 0.0, 1.0)
+    settings = {
+        "reference": str(config.reference),
+        "threshold": config.threshold,
+        "samples": config.samples,
+        "seed": config.seed,
+        "align": config.align,
+        "cull_to_views": None if config.cull_to_views is None else str(config.cull_to_views),
+        "cull_margin": margin if config.cull_to_views is not None else None,
+        "reference_samples_compared": len(ref_samples.points),
+        "units": "capture units (those of the reference mesh and the capture poses)",
+        "render_up": [float(x) for x in up],
+        "meshes": per_mesh,
+    }
+    return results, settings
+
+
+def metrics_dict(results: Sequence[MeshComparison]) -> dict[str, dict[str, float]]:
+    return {r.label: {k: float(v) for k, v in asdict(r.metrics).items()} for r in results}
+
+
+def write_json(path: Path, payload: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def print_table(results: Sequence[MeshComparison], threshold: float) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"Mesh comparison (capture units, threshold {threshold:g})")
+    table.add_column("mesh")
+    for name in METRIC_NAMES:
+        table.add_column(name.replace("_", " "), justify="right")
+    for r in results:
+        m = asdict(r.metrics)
+        table.add_row(r.label, *[f"{m[name]:.4f}" for name in METRIC_NAMES])
+    console = Console()
+    if not console.is_terminal:  # a log file: do not squeeze the columns to 80 characters
+        console = Console(width=140)
+    console.print(table)
+
+
+def run(config: CompareConfig) -> dict[str, dict[str, float]]:
+    """Compare, write the report folder, print the table; returns metrics.json's content."""
+    from mvsa_splat import report
+
+    results, settings = compare_meshes(config)
+    config.report.mkdir(parents=True, exist_ok=True)
+    metrics = metrics_dict(results)
+    write_json(config.report / "metrics.json", metrics)
+    write_json(config.report / "settings.json", settings)
+    renders = None
+    if config.render:
+        views = views_from_capture(config.cull_to_views) if config.cull_to_views is not None else None
+        renders = report.write_renders(
+            config.report, results, load_mesh(config.reference), settings, config.render_size, cull_views=views
+        )
+    report.write_report(config.report, results, settings, renders)
+    print_table(results, config.threshold)
+    print(f"report: {config.report / 'report.html'}")
+    return metrics
+
+
+def main(argv: list[str] | None = None, prog: str = "mvsa_splat compare") -> None:
+    import tyro
+
+    config = tyro.cli(CompareConfig, args=argv, prog=prog, description=__doc__.split("\n\n")[0])
+    try:
+        run(config)
+    except (MeshFileError, CullingError, FileNotFoundError, ValueError) as error:
+        raise SystemExit(f"{prog}: error: {error}") from None
+
+
+if __name__ == "__main__":
+    main()
