@@ -1,0 +1,398 @@
+"""`mvsa_splat precompute`: MVSA depth, normals and confidence for every training view of a capture.
+
+Two phases, both resumable:
+
+1. per frame: select sources (scale-free), run the model (heuristic range + one refinement),
+   upsample to the capture's image size, compute normals -> ``depth/`` and ``normal/``;
+2. per frame, once every depth exists: multi-view consistency against the sources' own depths
+   -> ``confidence/`` and ``preview/``.
+
+The index (``mvsa_index.json``) records the settings (and their hash), conventions, the sources
+and depth ranges of each frame, timings, and each frame's status. Under torchrun each rank does
+a contiguous block of frames and keeps its own shard index; rank 0 merges them at the end.
+
+Model resolution (``--keep-aspect``, the default): the budget is ``--max-pixels`` or the area of
+``--resolution``; the height is a multiple of 32, the width is the multiple of 32 nearest to
+height x (capture aspect), and the largest such size within the budget is used (640x480 budget:
+4:3 -> 640x480, 16:9 -> 736x416, 3:2 -> 672x448). ``--no-keep-aspect`` uses ``--resolution``
+as is (the official code squashes every image to 640x480).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+import torch
+import tyro
+
+from mvsa_splat import __version__
+from mvsa_splat import distributed as dist_utils
+from mvsa_splat import precompute_io as pio
+from mvsa_splat.confidence import ConsistencyThresholds
+from mvsa_splat.feature_cache import FeatureCache
+from mvsa_splat.precompute_model import MissingCheckpointError, frame_stem
+from mvsa_splat.precompute_phases import phase_depth, phase_confidence
+
+PIPELINE_VERSION = "mvsa-precompute/1"
+SIZE_MULTIPLE = 32
+
+
+class SettingsChangedError(ValueError):
+    """The output folder holds results made with other settings."""
+
+
+class SelectionError(ValueError):
+    """A ``--frames`` or ``--resolution`` value that cannot be parsed."""
+
+
+@dataclass
+class PrecomputeConfig:
+    """Compute MVSA depth, normals and multi-view confidence for every view of a capture."""
+
+    data: Path
+    """Capture folder (nerfstudio transforms.json or COLMAP sparse model) or a transforms.json."""
+    checkpoint: Optional[Path] = None
+    """MVSAnywhere checkpoint (official mvsanywhere_hero.ckpt / mvsanywhere_dot.ckpt); default: $MVSA_CHECKPOINT."""
+    model: Literal["mvsa", "planesweep"] = "mvsa"
+    """mvsa: the network from --checkpoint; planesweep: the weights-free classical plane sweep."""
+    output: Optional[Path] = None
+    """Output folder; default CAPTURE/mvsa."""
+    resolution: str = "640x480"
+    """Model input size WxH; with --keep-aspect only its pixel count is used (the budget)."""
+    max_pixels: Optional[int] = None
+    """Pixel budget of the model input (overrides the area of --resolution)."""
+    keep_aspect: bool = True
+    """Keep the capture's aspect within the budget (sides multiples of 32) instead of squashing."""
+    num_sources: int = 7
+    """Source views per reference frame."""
+    device: str = "cpu"
+    """cpu, cuda or cuda:N (under torchrun cuda means cuda:LOCAL_RANK)."""
+    precision: Literal["fp32", "bf16"] = "fp32"
+    """Network precision (bf16 = autocast)."""
+    batch_size: int = 1
+    """Reference frames per forward pass."""
+    frames: str = "all"
+    """Frames to process: all, A:B[:S] (slice of the capture's frame order), every:K, or a comma list of indices/stems."""
+    overwrite: bool = False
+    """Discard earlier outputs in the output folder (needed when a setting changed)."""
+    confidence_rel_depth: float = 0.03
+    """A source view agrees when the round-trip depth differs by at most this fraction."""
+    confidence_reproj_px: float = 1.5
+    """... and the round trip lands within this many pixels (of the model resolution)."""
+    sky_threshold: float = 0.5
+    """Pixels with sky probability above this are invalid (depth 0); 1 keeps everything."""
+    normal_dtype: Literal["float16", "float32"] = "float16"
+    """Storage type of normal/<stem>.npy."""
+    cache_mb: int = 2048
+    """Memory bound of the per-frame cache (images, matching features, depths); 0 disables it."""
+    loader_threads: int = 1
+    """Background threads that read and resize images ahead of the network."""
+    num_threads: Optional[int] = None
+    """torch CPU threads (default: torch's own choice)."""
+    preview_width: int = 256
+    """Width of each of the four preview panels."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+@dataclass
+class PrecomputeSummary:
+    output: Path
+    index_path: Path
+    frames: int
+    depth_computed: int = 0
+    depth_skipped: int = 0
+    confidence_computed: int = 0
+    confidence_skipped: int = 0
+    seconds: dict = field(default_factory=dict)
+    cache: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# options
+
+
+def parse_wh(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise SelectionError(f"--resolution {text!r}: expected WIDTHxHEIGHT, e.g. 640x480") from None
+    if width <= 0 or height <= 0:
+        raise SelectionError(f"--resolution {text!r}: sides must be positive")
+    return width, height
+
+
+def model_resolution(image_wh: tuple[int, int], resolution: str, max_pixels: int | None,
+                     keep_aspect: bool, multiple: int = SIZE_MULTIPLE) -> tuple[int, int]:
+    """Model input (H, W): see the module docstring for the rule."""
+    width, height = parse_wh(resolution)
+    if not keep_aspect:
+        if width % multiple or height % multiple:
+            raise SelectionError(f"--resolution {resolution}: both sides must be multiples of {multiple}")
+        return height, width
+    budget = int(max_pixels) if max_pixels else width * height
+    aspect = image_wh[0] / image_wh[1]
+    best = None
+    h = multiple
+    while h * multiple <= budget:
+        w = max(multiple, round(h * aspect / multiple) * multiple)
+        if w * h <= budget:
+            key = (w * h, -abs(np.log(w / h / aspect)))
+            if best is None or key > best[0]:
+                best = (key, (h, w))
+        h += multiple
+    if best is None:
+        raise SelectionError(f"pixel budget {budget} is below one {multiple}x{multiple} block")
+    return best[1]
+
+
+def parse_frames(selection: str, stems: list[str]) -> list[int]:
+    """Frame indices for ``--frames`` (sorted, unique)."""
+    n = len(stems)
+    text = selection.strip()
+    try:
+        if text in ("", "all"):
+            return list(range(n))
+        if text.startswith("every:"):
+            return list(range(0, n, int(text.split(":", 1)[1])))
+        if ":" in text:
+            parts = [int(p) if p else None for p in text.split(":")]
+            return list(range(n))[slice(*parts)]
+        by_stem = {stem: i for i, stem in enumerate(stems)}
+        chosen = set()
+        for item in text.split(","):
+            item = item.strip()
+            if item in by_stem:
+                chosen.add(by_stem[item])
+            elif item.lstrip("-").isdigit() and -n <= int(item) < n:
+                chosen.add(int(item) % n)
+            else:
+                raise SelectionError(f"--frames: {item!r} is neither a frame index (0..{n - 1}) nor an image stem")
+        return sorted(chosen)
+    except (ValueError, ZeroDivisionError) as err:
+        if isinstance(err, SelectionError):
+            raise
+        raise SelectionError(f"--frames {selection!r}: expected all, A:B[:S], every:K or a comma list") from None
+
+
+def capture_fingerprint(poses: np.ndarray, Ks: list[np.ndarray], stems: list[str]) -> str:
+    digest = hashlib.sha256()
+    digest.update(json.dumps(stems).encode())
+    digest.update(np.ascontiguousarray(poses, dtype=np.float64).tobytes())
+    digest.update(np.ascontiguousarray(np.stack(Ks), dtype=np.float64).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def settings_hash(settings: dict) -> str:
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+
+
+CONVENTIONS = {
+    "camera_frame": "OpenCV (x right, y down, z forward)",
+    "world_T_cam": "camera-to-world",
+    "pixel_centres": "+0.5 (the top-left pixel's centre is (0.5, 0.5), as COLMAP/nerfstudio)",
+    "K": "per frame at the saved map resolution (the capture's image size); for distorted cameras "
+         "the undistorted K, and the maps refer to the undistorted image",
+    "depth": "float32 [H, W], z along the optical axis, in capture units (the poses' units), 0 = invalid",
+    "normal": "[H, W, 3] unit vectors in the OpenCV camera frame, facing the camera (n . viewdir <= 0), "
+              "0 where depth is invalid",
+    "confidence": "float32 [H, W] in [0, 1]: agreeing / considered source views (0 where invalid or unchecked)",
+    "preview": "JPEG: image | depth (inverse, turbo) | normals ((1 - n) / 2 as RGB) | confidence (viridis)",
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# the run
+
+
+def run_precompute(config: PrecomputeConfig) -> PrecomputeSummary:
+    from mvsa.frames import select_sources
+    from mvsa_splat.captures import load_capture
+    from mvsa_splat.precompute_model import build_estimator
+
+    if config.num_threads:
+        torch.set_num_threads(config.num_threads)
+    rank = dist_utils.setup(config.device)
+    device = dist_utils.rank_device(config.device, rank)
+    started = time.perf_counter()
+    try:
+        capture = load_capture(config.data)
+        frames = list(capture.frames)
+        stems = [frame_stem(f) for f in frames]
+        if len(set(stems)) != len(stems):
+            raise ValueError(f"{config.data}: two images share a file stem; their maps would overwrite each other")
+        if len(frames) < 2:
+            raise ValueError(f"{config.data}: precompute needs at least 2 posed frames, found {len(frames)}")
+        poses = np.stack([np.asarray(f.world_T_cam, dtype=np.float64) for f in frames])  # [N, 4, 4]
+        selected = parse_frames(config.frames, stems)
+        output = Path(config.output) if config.output else Path(config.data) / "mvsa"
+        if output.suffix == ".json":
+            raise SelectionError(f"--output {output}: expected a folder")
+        if Path(config.data).is_file():
+            output = Path(config.output) if config.output else Path(config.data).parent / "mvsa"
+        resolution_hw = model_resolution((frames[0].width, frames[0].height), config.resolution,
+                                         config.max_pixels, config.keep_aspect)
+        cache = FeatureCache(config.cache_mb * 2**20)
+        estimator = build_estimator(config.model, config.checkpoint, resolution_hw, device,
+                                    config.precision, config.sky_threshold, cache)
+        poses_t = torch.from_numpy(poses)
+        sources = {i: [int(s) for s in select_sources(poses_t, i, num_sources=config.num_sources)]
+                   for i in selected}
+        settings = {
+            "pipeline": PIPELINE_VERSION,
+            "model_kind": estimator.kind,
+            "checkpoint_sha256": estimator.checkpoint["sha256"] if estimator.checkpoint else None,
+            "model_resolution_hw": list(resolution_hw),
+            "keep_aspect": config.keep_aspect,
+            "num_sources": config.num_sources,
+            "num_refinements": 1,
+            "precision": config.precision,
+            "sky_threshold": config.sky_threshold,
+            "confidence_rel_depth": config.confidence_rel_depth,
+            "confidence_reproj_px": config.confidence_reproj_px,
+            "normal_dtype": config.normal_dtype,
+            "capture": capture_fingerprint(poses, [np.asarray(f.K) for f in frames], stems),
+        }
+        digest = settings_hash(settings)
+        _check_settings(output, settings, digest, config.overwrite, rank)
+        header = {
+            "format": "mvsa_index/1",
+            "tool": {"name": "mvsa_splat precompute", "version": __version__, "pipeline": PIPELINE_VERSION},
+            "capture": str(Path(config.data).resolve()),
+            "settings": settings,
+            "settings_hash": digest,
+            "model": {"kind": estimator.kind, "checkpoint": estimator.checkpoint},
+            "resolution": {"model_hw": list(resolution_hw), "budget": config.max_pixels or config.resolution,
+                           "keep_aspect": config.keep_aspect, "rule": "H multiple of 32, W = multiple of 32 "
+                           "nearest H*aspect, largest area within the budget"},
+            "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
+            "conventions": CONVENTIONS,
+            "layout": {kind: f"{kind}/<stem>{ext}" for kind, ext in pio.MAP_DIRS.items()},
+        }
+        ctx = RunContext(config, capture, frames, stems, poses, output, estimator, cache, rank, digest,
+                         header, sources, ConsistencyThresholds(config.confidence_rel_depth,
+                                                                config.confidence_reproj_px))
+        mine = dist_utils.shard(selected, rank)
+        summary = PrecomputeSummary(output=output, index_path=output / pio.INDEX_NAME, frames=len(selected))
+        try:
+            t0 = time.perf_counter()
+            summary.depth_computed, summary.depth_skipped = phase_depth(ctx, mine)
+            summary.seconds["depth"] = round(time.perf_counter() - t0, 3)
+            dist_utils.barrier(rank)
+            t0 = time.perf_counter()
+            summary.confidence_computed, summary.confidence_skipped = phase_confidence(ctx, mine)
+            summary.seconds["confidence"] = round(time.perf_counter() - t0, 3)
+            dist_utils.barrier(rank)
+        except KeyboardInterrupt:
+            ctx.save_shard()
+            if not rank.distributed:
+                ctx.write_merged_index(summary, interrupted=True)
+            print("mvsa_splat precompute: interrupted; finished frames are kept, rerun the same command to resume")
+            raise
+        summary.seconds["total"] = round(time.perf_counter() - started, 3)
+        summary.cache = cache.stats()
+        if rank.is_main:
+            ctx.write_merged_index(summary)
+        return summary
+    finally:
+        dist_utils.teardown(rank)
+
+
+def _check_settings(output: Path, settings: dict, digest: str, overwrite: bool, rank) -> None:
+    """Refuse results made with other settings unless --overwrite (which clears them, on rank 0)."""
+    problem = None
+    if not overwrite:
+        for path, index in pio.read_all_indices(output):
+            if index.get("settings_hash") != digest:
+                changes = pio.changed_settings(index.get("settings", {}), settings)
+                problem = (f"{path} was made with other settings ({'; '.join(changes) or 'unknown'}); "
+                           f"rerun with --overwrite to recompute every frame, or choose another --output")
+                break
+    if not dist_utils.all_ok(rank, problem is None):
+        raise SettingsChangedError(problem or "another rank found results made with other settings; see its message")
+    if overwrite:
+        dist_utils.barrier(rank)
+        if rank.is_main:
+            pio.clear_outputs(output)
+        dist_utils.barrier(rank)
+    if rank.is_main:
+        pio.remove_stale_temporaries(output)
+    dist_utils.barrier(rank)
+
+
+@dataclass
+class RunContext:
+    config: PrecomputeConfig
+    capture: object
+    frames: list
+    stems: list[str]
+    poses: np.ndarray
+    output: Path
+    estimator: object
+    cache: FeatureCache
+    rank: dist_utils.RankInfo
+    settings_hash: str
+    header: dict
+    sources: dict[int, list[int]]
+    thresholds: ConsistencyThresholds
+    entries: dict[str, dict] = field(default_factory=dict)  # this rank's frame entries
+
+    def known_entries(self) -> dict[str, dict]:
+        """Every entry with our settings in the merged index and all shard indices."""
+        indices = [content for _, content in pio.read_all_indices(self.output)]
+        merged = pio.merge_frame_entries(indices, self.settings_hash)
+        merged.update(pio.merge_frame_entries([{"frames": self.entries}], self.settings_hash))
+        return merged
+
+    def save_shard(self) -> None:
+        shard = dict(self.header, rank=self.rank.rank, world_size=self.rank.world_size, frames=self.entries)
+        pio.atomic_write_json(pio.shard_path(self.output, self.rank.rank), shard)
+
+    def write_merged_index(self, summary: PrecomputeSummary, interrupted: bool = False) -> None:
+        entries = self.known_entries()
+        frames = {stem: entries[stem] for stem in sorted(entries, key=lambda s: entries[s].get("index", 0))}
+        done = sum(e.get("status") == "done" for e in frames.values())
+        index = dict(self.header, frames=frames, run={
+            "finished": not interrupted and done == len(frames),
+            "world_size": self.rank.world_size,
+            "device": self.config.device,
+            "batch_size": self.config.batch_size,
+            "frames_done": done,
+            "summary": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(summary).items()},
+        })
+        pio.atomic_write_json(self.output / pio.INDEX_NAME, index)
+        if not interrupted:
+            for path in (self.output / pio.SHARD_DIR).glob("rank-*.json"):
+                path.unlink(missing_ok=True)
+
+
+def main(argv: list[str] | None = None, prog: str = "mvsa_splat precompute") -> PrecomputeSummary | None:
+    config = tyro.cli(PrecomputeConfig, args=argv, prog=prog)
+    try:
+        summary = run_precompute(config)
+    except KeyboardInterrupt:
+        raise SystemExit(130)
+    except MissingCheckpointError as err:
+        print(err)
+        raise SystemExit(2)
+    except (SettingsChangedError, SelectionError) as err:
+        print(f"mvsa_splat precompute: {err}")
+        raise SystemExit(2)
+    if dist_utils.rank_from_env().is_main:
+        print(
+            f"mvsa_splat precompute: {summary.frames} frames -> {summary.output} "
+            f"(depth: {summary.depth_computed} computed, {summary.depth_skipped} already done; "
+            f"confidence: {summary.confidence_computed} computed, {summary.confidence_skipped} already done; "
+            f"{summary.seconds.get('total', 0):.1f} s)"
+        )
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,268 @@
+"""The estimator side of `mvsa_splat precompute`: loading the model, frames, batched prediction.
+
+``FrameLoader`` reads, undistorts and resizes images in background threads (so decoding overlaps
+the network), ``Estimator`` wraps MVSA (or the plane sweep) and feeds it cached per-frame matching
+features, so that a frame used as a source by several references is encoded once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from mvsa_splat.feature_cache import FeatureCache
+
+CHECKPOINT_ENV = "MVSA_CHECKPOINT"
+OFFICIAL_WEIGHTS = (
+    "https://storage.googleapis.com/niantic-lon-static/research/mvsanywhere/mvsanywhere_hero.ckpt",
+    "https://storage.googleapis.com/niantic-lon-static/research/mvsanywhere/mvsanywhere_dot.ckpt",
+)
+
+
+class MissingCheckpointError(FileNotFoundError):
+    """No MVSAnywhere checkpoint was given or found."""
+
+
+def missing_checkpoint_message(path: Path | None) -> str:
+    what = f"checkpoint {path} does not exist" if path else "no MVSAnywhere checkpoint given"
+    return (
+        f"mvsa_splat precompute: {what}.\n"
+        "  Get the official weights (see https://github.com/nianticlabs/mvsanywhere, README 'Models'):\n"
+        f"    {OFFICIAL_WEIGHTS[0]}  (hero, recommended)\n"
+        f"    {OFFICIAL_WEIGHTS[1]}  (dot, faster)\n"
+        f"  then pass them with --checkpoint PATH or set {CHECKPOINT_ENV}=PATH.\n"
+        "  For a weights-free run use --model planesweep (classical plane sweep, lower quality)."
+    )
+
+
+def file_sha256(path: Path, chunk: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(chunk), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def resolve_checkpoint(checkpoint: Path | None) -> Path:
+    if checkpoint is None and os.environ.get(CHECKPOINT_ENV):
+        checkpoint = Path(os.environ[CHECKPOINT_ENV])
+    if checkpoint is None or not Path(checkpoint).is_file():
+        raise MissingCheckpointError(missing_checkpoint_message(checkpoint))
+    return Path(checkpoint).expanduser().resolve()
+
+
+# ---------------------------------------------------------------------------------------------
+# frames
+
+
+def frame_stem(frame) -> str:
+    return Path(frame.image_path).stem
+
+
+class FrameImageError(FileNotFoundError):
+    """An image of the capture that cannot be read."""
+
+
+def read_frame_image(capture, index: int, with_flag: bool = False):
+    """Frame ``index`` as the depth maps see it: RGB uint8 [H, W, 3] and its K [3, 3] (float64).
+
+    Distorted cameras are undistorted (``mvsa_splat.captures.undistort``); K is then the
+    undistorted pinhole K, which is what the written maps refer to.
+    """
+    import cv2
+
+    from mvsa_splat.captures.undistort import undistort_frame
+
+    frame = capture.frames[index]
+    bgr = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise FrameImageError(f"{frame.image_path}: cannot read this image (missing or not an image file)")
+    image, K = undistort_frame(frame, np.ascontiguousarray(bgr[..., ::-1]))
+    image, K = np.ascontiguousarray(image), np.asarray(K, dtype=np.float64)
+    return (image, K, bool(frame.is_distorted)) if with_flag else (image, K)
+
+
+def resize_for_model(image: np.ndarray, resolution_hw: tuple[int, int]) -> torch.Tensor:
+    """RGB uint8 [H, W, 3] -> uint8 [3, h, w] at the model resolution (area filter when shrinking)."""
+    import cv2
+
+    height, width = resolution_hw
+    if image.shape[:2] != (height, width):
+        shrink = width < image.shape[1] and height < image.shape[0]
+        image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()
+
+
+def scale_K(K: np.ndarray, from_wh: tuple[int, int], to_wh: tuple[int, int]) -> np.ndarray:
+    """K for a resized image (pixel centres at +0.5: the edges map to the edges, so K scales)."""
+    K = np.array(K, dtype=np.float64)
+    K[0] *= to_wh[0] / from_wh[0]
+    K[1] *= to_wh[1] / from_wh[1]
+    return K
+
+
+class FrameLoader:
+    """Model-resolution images, read ahead in background threads and kept in the feature cache."""
+
+    def __init__(self, capture, resolution_hw: tuple[int, int], cache: FeatureCache, threads: int = 1) -> None:
+        self.capture = capture
+        self.resolution_hw = resolution_hw
+        self.cache = cache
+        self.pool = ThreadPoolExecutor(max_workers=max(1, threads), thread_name_prefix="mvsa-load")
+        self.pending: dict[int, Future] = {}
+        self.full_K: dict[int, np.ndarray] = {}  # K of the saved maps (undistorted K if distorted)
+        self.full_wh: dict[int, tuple[int, int]] = {}
+        self.undistorted: dict[int, bool] = {}
+
+    def _load(self, index: int):
+        image, K, undistorted = read_frame_image(self.capture, index, with_flag=True)
+        return resize_for_model(image, self.resolution_hw), K, (image.shape[1], image.shape[0]), undistorted
+
+    def prefetch(self, indices) -> None:
+        for index in indices:
+            if index not in self.pending and ("image", index) not in self.cache:
+                self.pending[index] = self.pool.submit(self._load, index)
+
+    def model_image(self, index: int) -> tuple[torch.Tensor, np.ndarray]:
+        """uint8 [3, h, w] and K [3, 3] at the model resolution."""
+
+        def compute():
+            future = self.pending.pop(index, None) or self.pool.submit(self._load, index)
+            image, K, full_wh, undistorted = future.result()
+            self.full_K[index], self.full_wh[index], self.undistorted[index] = K, full_wh, undistorted
+            model_K = scale_K(K, full_wh, (self.resolution_hw[1], self.resolution_hw[0]))
+            return image, torch.from_numpy(model_K)
+
+        image, K = self.cache.get_or_compute(("image", index), compute)
+        return image, K.numpy()
+
+    def close(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# the estimator
+
+
+@dataclass
+class FramePrediction:
+    depth: torch.Tensor  # [h, w] float32 at the model resolution, 0 = invalid
+    depth_ranges: list[tuple[float, float]]
+
+
+class Estimator:
+    """MVSA (hero / dot) or the plane sweep behind one batched call with cached matching features."""
+
+    def __init__(self, model, kind: str, checkpoint: dict | None, resolution_hw, device, precision: str,
+                 sky_threshold: float, cache: FeatureCache) -> None:
+        self.model = model
+        self.kind = kind
+        self.checkpoint = checkpoint
+        self.resolution_hw = tuple(resolution_hw)
+        self.device = torch.device(device)
+        self.precision = precision
+        self.sky_threshold = sky_threshold
+        self.cache = cache
+        self.uses_features = hasattr(model, "matching_features")
+
+    def _autocast(self):
+        if self.precision == "bf16":
+            return torch.autocast(device_type=self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def _matching(self, index: int, image: torch.Tensor) -> torch.Tensor:
+        def compute():
+            with self._autocast():
+                feats = self.model.matching_features(image[None].to(self.device))  # [1, C, h/4, w/4]
+            return feats[0].float()
+
+        return self.cache.get_or_compute(("matching", index), compute)
+
+    @torch.inference_mode()
+    def predict(self, refs: list[int], sources: list[list[int]], loader: FrameLoader,
+                poses: np.ndarray) -> list[FramePrediction]:
+        """Depth at the model resolution for the reference frames ``refs`` (same number of sources each)."""
+        ref_imgs, ref_Ks, src_imgs, src_Ks = [], [], [], []
+        for ref, srcs in zip(refs, sources):
+            image, K = loader.model_image(ref)
+            ref_imgs.append(image)
+            ref_Ks.append(K)
+            loaded = [loader.model_image(s) for s in srcs]
+            src_imgs.append(torch.stack([img for img, _ in loaded]))
+            src_Ks.append(np.stack([k for _, k in loaded]))
+        dev = self.device
+        kwargs = {}
+        if self.uses_features:
+            kwargs["ref_matching_feats"] = torch.stack(
+                [self._matching(r, img) for r, img in zip(refs, ref_imgs)]).to(dev)
+            kwargs["src_matching_feats"] = torch.stack(
+                [torch.stack([self._matching(s, img) for s, img in zip(srcs, imgs)])
+                 for srcs, imgs in zip(sources, src_imgs)]).to(dev)
+        ref_pose = torch.from_numpy(poses[refs]).float().to(dev)  # [B, 4, 4]
+        src_pose = torch.from_numpy(np.stack([poses[s] for s in sources])).float().to(dev)  # [B, M, 4, 4]
+        with self._autocast():
+            pred = self.model.predict(
+                torch.stack(ref_imgs).to(dev),
+                torch.stack(src_imgs).to(dev),
+                torch.from_numpy(np.stack(ref_Ks)).float().to(dev),
+                ref_pose,
+                src_pose,
+                num_refinements=1,
+                src_K=torch.from_numpy(np.stack(src_Ks)).float().to(dev),
+                **kwargs,
+            )
+        depth = pred.depth.float()
+        if depth.dim() == 2:
+            depth = depth[None]
+        valid = torch.isfinite(depth) & (depth > 0)
+        if pred.sky is not None and self.sky_threshold < 1.0:
+            valid &= pred.sky.float().reshape(depth.shape) <= self.sky_threshold
+        depth = torch.where(valid, depth, torch.zeros_like(depth)).cpu()
+        ranges = [(lo.reshape(-1).float().cpu(), hi.reshape(-1).float().cpu()) for lo, hi in pred.depth_ranges]
+        return [
+            FramePrediction(depth[b], [(float(lo[b]), float(hi[b])) for lo, hi in ranges])
+            for b in range(len(refs))
+        ]
+
+
+def build_estimator(model_name: str, checkpoint: Path | None, resolution_hw, device: str, precision: str,
+                    sky_threshold: float, cache: FeatureCache) -> Estimator:
+    """Load MVSA from a checkpoint (or build the plane sweep) on ``device`` at ``resolution_hw``."""
+    if model_name == "planesweep":
+        from mvsa.planesweep import PlaneSweep, PlaneSweepConfig
+
+        # match on the chosen model resolution itself (the sweep's own default would shrink it)
+        model = PlaneSweep(PlaneSweepConfig(max_working_pixels=int(resolution_hw[0] * resolution_hw[1])))
+        kind, info = "planesweep", None
+    else:
+        from mvsa.checkpoint import load_model
+
+        path = resolve_checkpoint(checkpoint)
+        info = {"name": path.name, "path": str(path), "sha256": file_sha256(path)}
+        model = load_model(path, device=device)
+        kind = getattr(model, "kind", "mvsa")
+    if hasattr(model, "resolution"):
+        model.resolution = tuple(resolution_hw)
+    if hasattr(model, "to"):
+        model = model.to(device)
+    if hasattr(model, "eval"):
+        model.eval()
+    return Estimator(model, kind, info, resolution_hw, device, precision, sky_threshold, cache)
+
+
+def upsample_depth(depth: torch.Tensor, size_hw: tuple[int, int]) -> torch.Tensor:
+    """Bilinear upsampling of ``[h, w]`` depth to ``size_hw`` that never blends into invalid pixels."""
+    if tuple(depth.shape) == tuple(size_hw):
+        return depth
+    valid = (depth > 0).float()[None, None]
+    up = F.interpolate(depth[None, None], size=size_hw, mode="bilinear", align_corners=False)
+    up_valid = F.interpolate(valid, size=size_hw, mode="bilinear", align_corners=False)
+    return torch.where(up_valid > 0.999, up, torch.zeros_like(up))[0, 0]

@@ -1,0 +1,188 @@
+"""The two phases of `mvsa_splat precompute` (depth + normals, then confidence + preview).
+
+Each finished frame is written atomically and recorded in this rank's shard index at once, so a
+killed or interrupted run loses at most the frame (batch) in flight and a rerun skips the rest.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from mvsa_splat import precompute_io as pio
+from mvsa_splat.confidence import ConsistencyThresholds, consistency_confidence
+from mvsa_splat.precompute_model import FrameLoader, read_frame_image, upsample_depth
+
+
+def progress_bar(enabled: bool):
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn,
+                               TimeElapsedColumn, TimeRemainingColumn)
+    from rich.text import Text
+
+    class FramesPerSecond(ProgressColumn):
+        def render(self, task) -> Text:
+            speed = task.finished_speed or task.speed
+            return Text("? frames/s" if speed is None else f"{speed:.2f} frames/s")
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), FramesPerSecond(),
+                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), disable=not enabled)
+
+
+def make_batches(todo: list[int], sources: dict[int, list[int]], batch_size: int) -> list[list[int]]:
+    """Consecutive frames with the same number of sources, at most ``batch_size`` per batch."""
+    batches: list[list[int]] = []
+    for index in todo:
+        if batches and len(batches[-1]) < batch_size and len(sources[batches[-1][0]]) == len(sources[index]):
+            batches[-1].append(index)
+        else:
+            batches.append([index])
+    return batches
+
+
+def camera_normals(depth: torch.Tensor, K: np.ndarray) -> torch.Tensor:
+    """Unit normals [H, W, 3] (OpenCV camera frame, facing the camera, 0 where depth is invalid)."""
+    from mvsa.geometry import normals_from_depth
+
+    K_t = torch.from_numpy(np.asarray(K, dtype=np.float64)).to(depth.dtype)
+    return normals_from_depth(depth, K_t).permute(1, 2, 0).contiguous()
+
+
+def _frame_record(ctx, index: int) -> dict:
+    frame = ctx.frames[index]
+    return {
+        "index": index,
+        "image": str(frame.image_path),
+        "settings_hash": ctx.settings_hash,
+        "sources": [ctx.stems[s] for s in ctx.sources[index]],
+        "source_indices": list(ctx.sources[index]),
+        "rank": ctx.rank.rank,
+    }
+
+
+def phase_depth(ctx, mine: list[int]) -> tuple[int, int]:
+    """Depth + normals for this rank's frames; returns (computed, skipped)."""
+    known = ctx.known_entries()
+    todo, skipped = [], 0
+    for index in mine:
+        stem = ctx.stems[index]
+        entry = known.get(stem)
+        if (entry and pio.STATUS_ORDER.get(entry.get("status"), 0) >= 1
+                and entry.get("source_indices") == list(ctx.sources[index])
+                and pio.frame_files_exist(ctx.output, stem, "depth")):
+            ctx.entries[stem] = entry
+            skipped += 1
+        else:
+            todo.append(index)
+    config = ctx.config
+    batches = make_batches(todo, ctx.sources, max(1, config.batch_size))
+    loader = FrameLoader(ctx.capture, ctx.estimator.resolution_hw, ctx.cache, config.loader_threads)
+    label = "depth" + (f" [rank {ctx.rank.rank}]" if ctx.rank.distributed else "")
+    try:
+        with progress_bar(config.progress and bool(todo)) as bar:
+            task = bar.add_task(label, total=len(todo))
+            for k, batch in enumerate(batches):
+                for ahead in batches[k: k + 2]:
+                    loader.prefetch([i for r in ahead for i in [r, *ctx.sources[r]]])
+                t0 = time.perf_counter()
+                predictions = ctx.estimator.predict(batch, [ctx.sources[r] for r in batch], loader, ctx.poses)
+                predict_s = (time.perf_counter() - t0) / len(batch)
+                for index, prediction in zip(batch, predictions):
+                    _write_depth(ctx, index, prediction, loader, predict_s)
+                ctx.save_shard()
+                bar.advance(task, len(batch))
+    finally:
+        loader.close()
+    return len(todo), skipped
+
+
+def _write_depth(ctx, index: int, prediction, loader: FrameLoader, predict_s: float) -> None:
+    t0 = time.perf_counter()
+    stem = ctx.stems[index]
+    K = loader.full_K[index]
+    width, height = loader.full_wh[index]
+    depth = upsample_depth(prediction.depth.float(), (height, width))  # [H, W]
+    normals = camera_normals(depth, K)  # [H, W, 3]
+    normal_dtype = np.float16 if ctx.config.normal_dtype == "float16" else np.float32
+    pio.atomic_save_npy(pio.map_path(ctx.output, "depth", stem), depth.numpy().astype(np.float32))
+    pio.atomic_save_npy(pio.map_path(ctx.output, "normal", stem), normals.numpy().astype(normal_dtype))
+    valid = depth > 0
+    entry = _frame_record(ctx, index)
+    entry.update(
+        status="depth",
+        updated=pio.now(),
+        image_hw=[height, width],
+        K=np.asarray(K, dtype=np.float64).tolist(),
+        undistorted=bool(loader.undistorted.get(index, False)),
+        depth_ranges=[[lo, hi] for lo, hi in prediction.depth_ranges],
+        valid_fraction=round(float(valid.float().mean()), 6),
+        depth_median=float(depth[valid].median()) if valid.any() else 0.0,
+        timings={"predict_s": round(predict_s, 4), "write_s": round(time.perf_counter() - t0, 4)},
+    )
+    ctx.entries[stem] = entry
+
+
+def phase_confidence(ctx, mine: list[int]) -> tuple[int, int]:
+    """Confidence + preview for this rank's frames (all depths exist now); returns (computed, skipped)."""
+    known = ctx.known_entries()
+    available = {stem for stem, e in known.items()
+                 if pio.STATUS_ORDER.get(e.get("status"), 0) >= 1 and pio.frame_files_exist(ctx.output, stem, "depth")}
+    todo, skipped = [], 0
+    for index in mine:
+        stem = ctx.stems[index]
+        entry = known.get(stem)
+        if entry is None or stem not in available:
+            raise RuntimeError(f"frame {stem}: no depth after the first phase (see the errors above)")
+        checked = [ctx.stems[s] for s in ctx.sources[index] if ctx.stems[s] in available]
+        if (entry.get("status") == "done" and entry.get("confidence_sources") == checked
+                and pio.frame_files_exist(ctx.output, stem, "done")):
+            ctx.entries[stem] = entry
+            skipped += 1
+        else:
+            todo.append((index, checked))
+    label = "confidence" + (f" [rank {ctx.rank.rank}]" if ctx.rank.distributed else "")
+    model_width = ctx.estimator.resolution_hw[1]
+    with progress_bar(ctx.config.progress and bool(todo)) as bar:
+        task = bar.add_task(label, total=len(todo))
+        for index, checked in todo:
+            t0 = time.perf_counter()
+            stem = ctx.stems[index]
+            entry = dict(known[stem])
+            depth = _cached_depth(ctx, stem)
+            scale = depth.shape[1] / model_width  # thresholds are in model pixels
+            thresholds = ConsistencyThresholds(ctx.thresholds.rel_depth, ctx.thresholds.reproj_px * scale)
+            confidence = consistency_confidence(
+                depth,
+                torch.tensor(entry["K"], dtype=torch.float64),
+                torch.from_numpy(ctx.poses[index]),
+                [_cached_depth(ctx, s) for s in checked],
+                [torch.tensor(known[s]["K"], dtype=torch.float64) for s in checked],
+                [torch.from_numpy(ctx.poses[ctx.stems.index(s)]) for s in checked],
+                thresholds,
+            )
+            confidence = torch.where(depth > 0, confidence, torch.zeros_like(confidence)).numpy()
+            normals = np.load(pio.map_path(ctx.output, "normal", stem))
+            image, _ = read_frame_image(ctx.capture, index)
+            pio.atomic_save_npy(pio.map_path(ctx.output, "confidence", stem), confidence.astype(np.float32))
+            jpeg = pio.preview_jpeg(image, depth.numpy(), normals, confidence, ctx.config.preview_width)
+            pio.atomic_write_bytes(pio.map_path(ctx.output, "preview", stem), jpeg)
+            entry.update(
+                status="done",
+                updated=pio.now(),
+                confidence_sources=checked,
+                mean_confidence=round(float(confidence.mean()), 6),
+                confident_fraction=round(float((confidence >= 0.5).mean()), 6),
+                timings=dict(entry.get("timings", {}), confidence_s=round(time.perf_counter() - t0, 4)),
+            )
+            ctx.entries[stem] = entry
+            ctx.save_shard()
+            bar.advance(task)
+    return len(todo), skipped
+
+
+def _cached_depth(ctx, stem: str) -> torch.Tensor:
+    def load():
+        return torch.from_numpy(np.load(pio.map_path(ctx.output, "depth", stem)))
+
+    return ctx.cache.get_or_compute(("depth", stem), load)
