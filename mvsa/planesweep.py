@@ -1,0 +1,339 @@
+"""A weights-free classical plane sweep with the MVSA interface.
+
+``PlaneSweep.predict`` takes exactly what ``MVSA.predict`` takes and returns an
+:class:`~mvsa.prediction.MVSAPrediction`. It uses the same test-time depth range (the pose
+heuristic of :mod:`mvsa.depth_range`, or the caller's range) and the same cascade
+(``num_refinements`` extra passes on the range refined from the previous pass), so it exercises the
+geometry end to end and gives the pipeline depths when no checkpoint is present.
+
+One pass:
+
+1. grey images at a working grid of at most ``max_working_pixels`` (aspect kept), intrinsics
+   scaled with the +0.5 rule;
+2. ``num_planes`` fronto-parallel planes log-spaced over the range (:func:`mvsa.depth_range.depth_planes`);
+   every source is warped onto the reference for every plane (bilinear, via the plane-induced
+   mapping ``p_src ~ K_src (d R ray + t)``);
+3. the zero-mean normalised cross-correlation (NCC) of ``patch_size`` x ``patch_size`` patches
+   between the reference and each warped source;
+4. aggregation over sources: the mean of the ``top_k`` best NCCs, which ignores sources where the
+   pixel is occluded or out of view;
+5. winner-take-all over the planes with parabolic sub-plane refinement (in log depth, where the
+   planes are evenly spaced), then bilinear upsampling to the input resolution.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from mvsa.depth_range import depth_planes, heuristic_depth_range, refine_depth_range
+from mvsa.geometry import pixel_grid, resize_intrinsics
+from mvsa.prediction import MVSAPrediction
+
+__all__ = ["PlaneSweepConfig", "PlaneSweep", "PlaneSweepInputError"]
+
+
+class PlaneSweepInputError(ValueError):
+    """Inputs of the wrong shape, type or value."""
+
+
+@dataclass
+class PlaneSweepConfig:
+    """Settings of the classical plane sweep."""
+
+    num_planes: int = 64
+    """Depth hypotheses per pass (log-spaced, as the network's cost volume)."""
+    max_working_pixels: int = 160 * 120
+    """Matching runs on a grid of at most this many pixels (aspect kept; default: the network's
+    160x120 matching grid of a 640x480 image); depth is upsampled to the input size after."""
+    patch_size: int = 7
+    """Side of the square NCC window on the working grid (odd)."""
+    top_k: int = 3
+    """Average of the ``top_k`` best source NCCs per pixel and plane (robust to occlusion)."""
+    plane_chunk: int = 16
+    """Planes evaluated at once (bounds memory: ``plane_chunk * sources * working pixels`` floats)."""
+    variance_eps: float = 1e-4
+    """Floor on patch intensity variance (intensities in [0, 1]); flat patches give NCC ~ 0."""
+
+
+def _as_float_images(images: torch.Tensor, name: str) -> torch.Tensor:
+    if images.dtype == torch.uint8:
+        return images.float() / 255.0
+    if not torch.is_floating_point(images):
+        raise PlaneSweepInputError(f"{name} must be uint8 or float in [0, 1], got {images.dtype}")
+    if not torch.isfinite(images).all():
+        raise PlaneSweepInputError(f"{name} contains NaN or inf values")
+    return images.float()
+
+
+def _grey(images: torch.Tensor) -> torch.Tensor:
+    """[..., 3, H, W] RGB in [0, 1] -> [..., 1, H, W] luma."""
+    weights = torch.tensor([0.299, 0.587, 0.114], dtype=images.dtype, device=images.device)
+    return (images * weights.view(3, 1, 1)).sum(dim=-3, keepdim=True)
+
+
+def _working_size(height: int, width: int, max_pixels: int) -> tuple[int, int]:
+    if height * width <= max_pixels:
+        return height, width
+    factor = math.sqrt(max_pixels / (height * width))
+    return max(8, int(round(height * factor))), max(8, int(round(width * factor)))
+
+
+def _resize(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """[N, C, H, W] -> [N, C, h, w], antialiased when shrinking."""
+    if tuple(images.shape[-2:]) == tuple(size):
+        return images
+    return F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
+
+
+def _box_sum(x: torch.Tensor, size: int) -> torch.Tensor:
+    """Sum over ``size`` x ``size`` windows of [N, C, H, W] (zero outside), same size.
+
+    Two cumulative sums: ~5x faster than ``avg_pool2d`` on CPU for the 7x7 windows used here.
+    """
+    pad = size // 2
+    c = F.pad(x, (pad + 1, pad)).cumsum(-1)
+    x = c[..., size:] - c[..., :-size]
+    c = F.pad(x, (0, 0, pad + 1, pad)).cumsum(-2)
+    return c[..., size:, :] - c[..., :-size, :]
+
+
+class PlaneSweep:
+    """Classical NCC plane sweep with the ``MVSA.predict`` signature (no weights, no training)."""
+
+    def __init__(self, config: PlaneSweepConfig | None = None):
+        self.config = config or PlaneSweepConfig()
+        if self.config.patch_size % 2 != 1 or self.config.patch_size < 1:
+            raise PlaneSweepInputError(f"patch_size must be odd, got {self.config.patch_size}")
+        if self.config.num_planes < 3:
+            raise PlaneSweepInputError(f"num_planes must be >= 3, got {self.config.num_planes}")
+
+    # ------------------------------------------------------------------ input handling
+
+    @staticmethod
+    def _batch_inputs(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K):
+        if ref_image.dim() == 3:
+            ref_image = ref_image.unsqueeze(0)
+            src_images = src_images.unsqueeze(0) if src_images.dim() == 4 else src_images
+        if ref_image.dim() != 4 or ref_image.shape[1] != 3:
+            raise PlaneSweepInputError(
+                f"ref_image must be [B, 3, H, W] or [3, H, W], got {list(ref_image.shape)}"
+            )
+        batch, _, height, width = ref_image.shape
+        if src_images.dim() == 4 and batch == 1:
+            src_images = src_images.unsqueeze(0)
+        if (
+            src_images.dim() != 5
+            or src_images.shape[0] != batch
+            or src_images.shape[2] != 3
+            or src_images.shape[1] < 1
+        ):
+            raise PlaneSweepInputError(
+                f"src_images must be [B, M, 3, H, W] (or [M, 3, H, W]) with M >= 1 and B = {batch}, "
+                f"got {list(src_images.shape)}"
+            )
+        num_src = src_images.shape[1]
+
+        def batched(x: torch.Tensor, shape: tuple[int, ...], name: str) -> torch.Tensor:
+            x = torch.as_tensor(x)
+            if not torch.is_floating_point(x):
+                x = x.double()
+            while x.dim() < len(shape):
+                x = x.unsqueeze(0)
+            if x.shape[-2:] == (4, 4) and shape[-1] == 3:
+                x = x[..., :3, :3]
+            try:
+                x = x.expand(*shape)
+            except RuntimeError:
+                raise PlaneSweepInputError(
+                    f"{name} must broadcast to {list(shape)}, got {list(x.shape)}"
+                ) from None
+            if not torch.isfinite(x).all():
+                raise PlaneSweepInputError(f"{name} contains NaN or inf values")
+            return x.to(torch.float64)
+
+        K = batched(K, (batch, 3, 3), "K")
+        src_K = K.unsqueeze(1).expand(batch, num_src, 3, 3) if src_K is None else src_K
+        src_K = batched(src_K, (batch, num_src, 3, 3), "src_K")
+        ref_pose = batched(ref_world_T_cam, (batch, 4, 4), "ref_world_T_cam")
+        src_pose = batched(src_world_T_cam, (batch, num_src, 4, 4), "src_world_T_cam")
+        return ref_image, src_images, K, src_K, ref_pose, src_pose, (height, width)
+
+    # ------------------------------------------------------------------ one pass
+
+    def _sweep(
+        self,
+        ref_grey: torch.Tensor,  # [B, 1, h, w]
+        src_grey: torch.Tensor,  # [B, M, 1, h, w]
+        rays: torch.Tensor,  # [B, h, w, 3] invK @ pixel, float64
+        src_KR_t: tuple[torch.Tensor, torch.Tensor],  # [B, M, 3, 3], [B, M, 3]
+        planes: torch.Tensor,  # [B, D]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        cfg = self.config
+        batch, num_src = src_grey.shape[:2]
+        height, width = ref_grey.shape[-2:]
+        num_planes = planes.shape[1]
+        KR, Kt = (x.float() for x in src_KR_t)
+        top_k = min(cfg.top_k, num_src)
+        size = cfg.patch_size
+
+        # window means of the reference (border windows are normalised by their pixel count)
+        count = _box_sum(torch.ones(1, 1, height, width), size)[0, 0]  # [h, w]
+        mean_r = _box_sum(ref_grey, size)[:, 0] / count  # [B, h, w]
+        var_r = (_box_sum(ref_grey * ref_grey, size)[:, 0] / count - mean_r**2).clamp_min(0)
+        var_r = var_r + cfg.variance_eps
+        scale = torch.tensor([2.0 / width, 2.0 / height])
+
+        scores = torch.empty(batch, num_planes, height, width)
+        for b in range(batch):
+            # K_src R rays: the depth-independent part of the plane-induced mapping, [M, h, w, 3]
+            A = torch.einsum("mij,hwj->mhwi", KR[b], rays[b].float())
+            src = src_grey[b]  # [M, 1, h, w]
+            for start in range(0, num_planes, cfg.plane_chunk):
+                d = planes[b, start : start + cfg.plane_chunk].float()  # [Dc]
+                chunk = d.shape[0]
+                # [M, Dc, h, w, 3] homogeneous source pixels of every plane point
+                p = d.view(1, -1, 1, 1, 1) * A.unsqueeze(1) + Kt[b].view(num_src, 1, 1, 1, 3)
+                z = p[..., 2]
+                in_front = z > 1e-6
+                uv = p[..., :2] / torch.where(in_front, z, torch.ones_like(z)).unsqueeze(-1)
+                u, v = uv[..., 0], uv[..., 1]
+                inside = in_front & (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
+                grid = (uv * scale - 1.0).clamp_(-2.0, 2.0).flatten(1, 2)  # [M, Dc*h, w, 2]
+                warped = F.grid_sample(
+                    src, grid, mode="bilinear", padding_mode="border", align_corners=False
+                ).view(num_src * chunk, 1, height, width)
+                stats = _box_sum(
+                    torch.cat((warped, warped * warped, warped * ref_grey[b]), dim=1), size
+                ) / count  # [M*Dc, 3, h, w]
+                mean_s, mean_ss, mean_rs = stats.unbind(1)
+                var_s = (mean_ss - mean_s * mean_s).clamp_min_(0).add_(cfg.variance_eps)
+                ncc = (mean_rs - mean_s * mean_r[b]).div_(torch.sqrt(var_s.mul_(var_r[b])))
+                ncc = ncc.view(num_src, chunk, height, width).masked_fill_(~inside, -1.0)
+                best = ncc.topk(top_k, dim=0).values if top_k < num_src else ncc
+                scores[b, start : start + chunk] = best.mean(dim=0)
+        return self._winner_take_all(scores, planes)
+
+    @staticmethod
+    def _winner_take_all(
+        scores: torch.Tensor, planes: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Best plane per pixel with parabolic sub-plane refinement: (depth, score) [B, h, w]."""
+        num_planes = scores.shape[1]
+        best_score, best = scores.max(dim=1)  # [B, h, w]
+        lo = (best - 1).clamp_min(0)
+        hi = (best + 1).clamp_max(num_planes - 1)
+        s_lo = scores.gather(1, lo.unsqueeze(1)).squeeze(1)
+        s_hi = scores.gather(1, hi.unsqueeze(1)).squeeze(1)
+        curvature = s_lo - 2.0 * best_score + s_hi
+        interior = (best > 0) & (best < num_planes - 1) & (curvature < 0)
+        offset = 0.5 * (s_lo - s_hi) / torch.where(interior, curvature, -torch.ones_like(curvature))
+        offset = torch.where(interior, offset.clamp(-0.5, 0.5), torch.zeros_like(offset))
+        log_lo = torch.log(planes[:, 0]).view(-1, 1, 1)
+        log_step = (torch.log(planes[:, -1] / planes[:, 0]) / (num_planes - 1)).view(-1, 1, 1)
+        depth = torch.exp(log_lo + (best.to(log_lo.dtype) + offset.to(log_lo.dtype)) * log_step)
+        return depth.float(), best_score
+
+    # ------------------------------------------------------------------ the interface
+
+    @torch.no_grad()
+    def predict(
+        self,
+        ref_image: torch.Tensor,
+        src_images: torch.Tensor,
+        K: torch.Tensor,
+        ref_world_T_cam: torch.Tensor,
+        src_world_T_cam: torch.Tensor,
+        depth_range: tuple | None = None,
+        num_refinements: int = 1,
+        src_K: torch.Tensor | None = None,
+    ) -> MVSAPrediction:
+        """Depth of each reference image from its source views (same contract as ``MVSA.predict``).
+
+        Args:
+            ref_image: [B, 3, H, W] or [3, H, W], uint8 or float in [0, 1].
+            src_images: [B, M, 3, H, W] or [M, 3, H, W], same size as the reference.
+            K: [B, 3, 3] or [3, 3] reference intrinsics at (H, W), +0.5 pixel centres.
+            ref_world_T_cam: [B, 4, 4] or [4, 4] camera-to-world, OpenCV frame.
+            src_world_T_cam: [B, M, 4, 4] or [M, 4, 4].
+            depth_range: optional ``(min, max)`` (floats or [B] tensors) used as is for the
+                first pass instead of the pose heuristic.
+            num_refinements: cascade passes after the first (official test time: 1).
+            src_K: [B, M, 3, 3] or [M, 3, 3] source intrinsics (default: ``K`` for all).
+
+        Returns:
+            MVSAPrediction with ``depth`` [B, H, W] (input resolution), ``sky = None``, the range of
+            every pass and per pass ``depth_bhw`` / ``score_bhw`` (working grid; the score is the
+            aggregated NCC of the chosen plane, in [-1, 1]) and ``depth_planes_bd``.
+        """
+        cfg = self.config
+        ref_image, src_images, K, src_K, ref_pose, src_pose, (H, W) = self._batch_inputs(
+            ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K
+        )
+        if src_images.shape[-2:] != (H, W):
+            raise PlaneSweepInputError(
+                f"source images must have the reference size {H}x{W}, got "
+                f"{list(src_images.shape[-2:])} (resize them and scale src_K accordingly)"
+            )
+        if num_refinements < 0:
+            raise PlaneSweepInputError(f"num_refinements must be >= 0, got {num_refinements}")
+        batch, num_src = src_images.shape[:2]
+        ref_image = _as_float_images(ref_image.cpu(), "ref_image")
+        src_images = _as_float_images(src_images.cpu(), "src_images")
+        K, src_K, ref_pose, src_pose = (x.cpu() for x in (K, src_K, ref_pose, src_pose))
+
+        # pass-1 range: the caller's, or the official pose heuristic at the input resolution
+        if depth_range is None:
+            min_d, max_d = heuristic_depth_range(
+                ref_pose, torch.linalg.inv(src_pose), src_K[:, 0, 0, 0], W
+            )
+        else:
+            lo, hi = depth_range
+            min_d = torch.as_tensor(lo, dtype=torch.float64).reshape(-1).expand(batch)
+            max_d = torch.as_tensor(hi, dtype=torch.float64).reshape(-1).expand(batch)
+            min_d, max_d = min_d.reshape(-1, 1, 1, 1), max_d.reshape(-1, 1, 1, 1)
+        if not (torch.isfinite(min_d).all() and torch.isfinite(max_d).all()):
+            raise PlaneSweepInputError("the depth range is not finite (coincident camera centres?)")
+        if not ((min_d > 0).all() and (max_d > min_d).all()):
+            raise PlaneSweepInputError(
+                f"depth range must satisfy 0 < min < max, got min={min_d.flatten().tolist()} "
+                f"max={max_d.flatten().tolist()} (do the sources have distinct camera centres?)"
+            )
+
+        # the working grid
+        h, w = _working_size(H, W, cfg.max_working_pixels)
+        ref_grey = _resize(_grey(ref_image), (h, w))  # [B, 1, h, w]
+        src_grey = _resize(_grey(src_images).flatten(0, 1), (h, w)).view(batch, num_src, 1, h, w)
+        K_w = resize_intrinsics(K, (H, W), (h, w))  # [B, 3, 3]
+        src_K_w = resize_intrinsics(src_K, (H, W), (h, w))  # [B, M, 3, 3]
+
+        grid = pixel_grid(h, w, dtype=torch.float64)
+        homog = torch.cat((grid, torch.ones_like(grid[..., :1])), dim=-1)  # [h, w, 3]
+        rays = torch.einsum("bij,hwj->bhwi", torch.linalg.inv(K_w), homog)  # [B, h, w, 3]
+        src_T_ref = torch.linalg.inv(src_pose) @ ref_pose.unsqueeze(1)  # [B, M, 4, 4]
+        KR = src_K_w @ src_T_ref[..., :3, :3]
+        Kt = (src_K_w @ src_T_ref[..., :3, 3:]).squeeze(-1)
+
+        depth_ranges: list[tuple[torch.Tensor, torch.Tensor]] = []
+        outputs: list[dict[str, torch.Tensor]] = []
+        depth_w = None
+        for pass_index in range(num_refinements + 1):
+            if pass_index > 0:
+                min_d, max_d = refine_depth_range(depth_w.unsqueeze(1).double(), min_d, max_d)
+            planes = depth_planes(min_d, max_d, cfg.num_planes)  # [B, D]
+            depth_w, score = self._sweep(ref_grey, src_grey, rays, (KR, Kt), planes)
+            depth_ranges.append((min_d.reshape(-1).float(), max_d.reshape(-1).float()))
+            outputs.append(
+                {"depth_bhw": depth_w, "score_bhw": score, "depth_planes_bd": planes.float()}
+            )
+
+        depth = depth_w
+        if (h, w) != (H, W):
+            log_depth = F.interpolate(
+                torch.log(depth_w).unsqueeze(1), size=(H, W), mode="bilinear", align_corners=False
+            )
+            depth = torch.exp(log_depth).squeeze(1)
+        return MVSAPrediction(depth=depth, sky=None, depth_ranges=depth_ranges, outputs=outputs)
