@@ -1,0 +1,286 @@
+"""Training data of mvsa-splatfacto: nerfstudio's full-image datamanager plus the MVSA maps.
+
+Each batch gets, next to ``image`` [H, W, 3]:
+- ``mvsa_depth`` [H, W, 1] float32, z-depth in **nerfstudio units** (the capture's units from
+  ``mvsa_splat precompute`` times ``dataparser_scale / applied_scale``, the factor nerfstudio's
+  dataparser applied to the poses), 0 = invalid (sky, no match);
+- ``mvsa_normal`` [H, W, 3] float32, unit vectors in the frame the model renders normals in (the
+  OpenCV camera frame of gsplat's view matrices), facing the camera, 0 = invalid;
+- ``mvsa_confidence`` [H, W, 1] float32 in [0, 1] (1 when the precompute wrote none).
+
+The maps are stored at the capture's image size; they are resized to the size of the image the
+dataset loads (nerfstudio's ``downscale_factor`` / ``camera_res_scale_factor``), and during training
+the model area-averages them with the same factor as Splatfacto's 1/4 -> full resolution schedule.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, Literal, Optional, Tuple, Type, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatamanager, FullImageDatamanagerConfig
+from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
+from nerfstudio.data.datasets.base_dataset import InputDataset
+
+MAP_KEYS = ("mvsa_depth", "mvsa_normal", "mvsa_confidence")
+NormalFrame = Literal["opencv", "opengl"]
+
+
+class MissingMVSAMapsError(FileNotFoundError):
+    """A training view has no precomputed MVSA depth."""
+
+
+class BadMVSAMapError(ValueError):
+    """A precomputed map has the wrong shape, dtype or values."""
+
+
+# ----------------------------------------------------------------------------- pure helpers
+
+
+def convert_normals(normals_opencv: torch.Tensor, frame: NormalFrame) -> torch.Tensor:
+    """Camera-frame normals [..., 3] from the OpenCV frame (as on disk) into ``frame``:
+    identity for "opencv", (x, -y, -z) for nerfstudio's "opengl" camera frame. Its own inverse."""
+    if frame == "opencv":
+        return normals_opencv
+    if frame == "opengl":
+        return normals_opencv * normals_opencv.new_tensor([1.0, -1.0, -1.0])
+    raise ValueError(f"unknown camera frame {frame!r}; use 'opencv' or 'opengl'")
+
+
+def masked_area_downscale(value: torch.Tensor, valid: torch.Tensor, factor: int) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Average value [H, W, C] over the valid [H, W] pixels of each factor x factor block, exactly
+    the blocks of Splatfacto's ``resize_image`` (stride = kernel = factor, output [H//f, W//f]).
+
+    Returns (value [H//f, W//f, C], valid fraction [H//f, W//f]); blocks without a valid pixel get 0.
+    """
+    if factor == 1:
+        return value, valid.to(value.dtype)
+    w = valid.to(value.dtype)[None, None]  # [1, 1, H, W]
+    v = (value * valid[..., None].to(value.dtype)).permute(2, 0, 1)[None]  # [1, C, H, W]
+    total = F.avg_pool2d(v, factor, stride=factor)[0].permute(1, 2, 0)  # [h, w, C]
+    frac = F.avg_pool2d(w, factor, stride=factor)[0, 0]  # [h, w]
+    mean = total / frac.clamp_min(1e-12)[..., None]
+    return torch.where(frac[..., None] > 0, mean, torch.zeros_like(mean)), frac
+
+
+def downscale_maps(
+    depth: torch.Tensor, normal: torch.Tensor, confidence: torch.Tensor, factor: int
+) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The MVSA maps at 1/factor: depth [H, W, 1], normal [H, W, 3], confidence [H, W, 1] ->
+    [H//f, W//f, *]. Depth and normals are averaged over valid pixels (normals renormalised);
+    a block is valid when at least half its pixels are; confidence is averaged with invalid = 0."""
+    if factor == 1:
+        return depth, normal, confidence
+    valid = depth[..., 0] > 0
+    small_depth, frac = masked_area_downscale(depth, valid, factor)
+    small_normal, _ = masked_area_downscale(normal, valid, factor)
+    small_conf, _ = masked_area_downscale(confidence * valid[..., None], torch.ones_like(valid), factor)
+    keep = (frac >= 0.5)[..., None]
+    small_depth = torch.where(keep, small_depth, torch.zeros_like(small_depth))
+    small_normal = torch.where(keep, F.normalize(small_normal, dim=-1, eps=1e-12), torch.zeros_like(small_normal))
+    small_conf = torch.where(keep, small_conf, torch.zeros_like(small_conf))
+    return small_depth, small_normal, small_conf
+
+
+def resize_maps(
+    depth: torch.Tensor, normal: torch.Tensor, confidence: torch.Tensor, size: Tuple[int, int]
+) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The maps resized to size = (H, W) for a dataset that loads images at another size.
+
+    An integer downscale uses :func:`downscale_maps`; anything else takes the nearest map pixel
+    (depth must not be blended across depth edges)."""
+    height, width = depth.shape[:2]
+    if (height, width) == tuple(size):
+        return depth, normal, confidence
+    fy, fx = height / size[0], width / size[1]
+    factor = int(round(fy))
+    if factor >= 2 and abs(fy - factor) < 1e-6 and abs(fx - factor) < 1e-6:
+        return downscale_maps(depth, normal, confidence, factor)
+    rows = ((torch.arange(size[0], dtype=torch.float64) + 0.5) * fy).floor().long().clamp_max(height - 1)
+    cols = ((torch.arange(size[1], dtype=torch.float64) + 0.5) * fx).floor().long().clamp_max(width - 1)
+    pick = lambda m: m[rows][:, cols]  # noqa: E731
+    return pick(depth), pick(normal), pick(confidence)
+
+
+def _applied_scale(data: Path) -> float:
+    """``applied_scale`` of a nerfstudio transforms.json (1 when absent or not a nerfstudio capture).
+
+    nerfstudio's dataparser multiplies the poses by its scale *before* folding applied_scale into the
+    reported ``dataparser_scale``; the capture's own units are those of the poses in the file."""
+    meta_path = data if data.suffix == ".json" else data / "transforms.json"
+    if not meta_path.is_file():
+        return 1.0
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return 1.0
+    return float(meta.get("applied_scale", 1.0))
+
+
+def capture_root(data: Path) -> Path:
+    """The capture directory of a ``--data`` path (a directory or its transforms.json)."""
+    return data.parent if data.suffix == ".json" else data
+
+
+# ----------------------------------------------------------------------------- dataset
+
+
+class MVSADataset(InputDataset):
+    """An InputDataset whose items carry the MVSA maps of their image (see the module docstring)."""
+
+    exclude_batch_keys_from_device = InputDataset.exclude_batch_keys_from_device + list(MAP_KEYS)
+
+    def __init__(
+        self,
+        dataparser_outputs: DataparserOutputs,
+        scale_factor: float = 1.0,
+        maps_dir: Optional[Path] = None,
+        depth_scale: float = 1.0,
+        normal_frame: NormalFrame = "opencv",
+        require_maps: bool = True,
+    ):
+        super().__init__(dataparser_outputs, scale_factor)
+        self.maps_dir = maps_dir
+        self.depth_scale = float(depth_scale)
+        self.normal_frame: NormalFrame = normal_frame
+        self.has_maps = maps_dir is not None and all(self._depth_path(i).is_file() for i in range(len(self)))
+        if require_maps:
+            self._check_maps()
+
+    def _depth_path(self, idx: int) -> Path:
+        assert self.maps_dir is not None
+        return self.maps_dir / "depth" / f"{Path(self.image_filenames[idx]).stem}.npy"
+
+    def _check_maps(self) -> None:
+        if self.maps_dir is None:
+            raise MissingMVSAMapsError("no MVSA maps folder given; run `mvsa_splat precompute --data CAPTURE` first")
+        missing = [self._depth_path(i) for i in range(len(self)) if not self._depth_path(i).is_file()]
+        if missing:
+            capture = self.maps_dir.parent
+            raise MissingMVSAMapsError(
+                f"{len(missing)} of {len(self)} training views have no MVSA depth (first: {missing[0]}); "
+                f"run `mvsa_splat precompute --data {capture}` first (or pass --pipeline.datamanager.mvsa-dir)"
+            )
+
+    def _load(self, kind: str, idx: int) -> Optional[np.ndarray]:
+        assert self.maps_dir is not None
+        path = self.maps_dir / kind / f"{Path(self.image_filenames[idx]).stem}.npy"
+        if not path.is_file():
+            return None
+        try:
+            array = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise BadMVSAMapError(f"{path}: not a readable .npy map ({error}); rerun `mvsa_splat precompute --overwrite`") from error
+        return array
+
+    def load_maps(self, idx: int) -> Optional[Dict[str, torch.Tensor]]:
+        """The maps of image idx at the map resolution, converted (depth x depth_scale, normals in
+        the render frame), or None when this view has none."""
+        if self.maps_dir is None:
+            return None
+        depth = self._load("depth", idx)
+        if depth is None:
+            return None
+        where = self._depth_path(idx)
+        if depth.ndim == 3 and depth.shape[-1] == 1:
+            depth = depth[..., 0]
+        if depth.ndim != 2:
+            raise BadMVSAMapError(f"{where}: depth must be [H, W], got shape {depth.shape}; rerun `mvsa_splat precompute --overwrite`")
+        depth = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        height, width = depth.shape
+        normal = self._load("normal", idx)
+        if normal is None:
+            normal = np.zeros((height, width, 3), np.float32)
+        elif normal.shape != (height, width, 3):
+            raise BadMVSAMapError(f"{where.parent.parent / 'normal'}: normal of {where.stem} must be [{height}, {width}, 3], got {normal.shape}")
+        confidence = self._load("confidence", idx)
+        if confidence is None:
+            confidence = np.ones((height, width), np.float32)
+        elif confidence.shape != (height, width):
+            raise BadMVSAMapError(f"{where.parent.parent / 'confidence'}: confidence of {where.stem} must be [{height}, {width}], got {confidence.shape}")
+        depth_t = torch.from_numpy(np.ascontiguousarray(depth))[..., None] * self.depth_scale  # [H, W, 1]
+        depth_t = torch.where(depth_t > 0, depth_t, torch.zeros_like(depth_t))
+        normal_t = torch.from_numpy(np.nan_to_num(normal.astype(np.float32)))  # [H, W, 3]
+        normal_t = F.normalize(normal_t, dim=-1, eps=1e-12)
+        normal_t = convert_normals(normal_t, self.normal_frame)
+        conf_t = torch.from_numpy(np.nan_to_num(confidence.astype(np.float32)))[..., None].clamp(0.0, 1.0)
+        return {"mvsa_depth": depth_t, "mvsa_normal": normal_t, "mvsa_confidence": conf_t}
+
+    def get_metadata(self, data: Dict) -> Dict:
+        maps = self.load_maps(data["image_idx"])
+        if maps is None:
+            return {}
+        size = tuple(data["image"].shape[:2])
+        depth, normal, confidence = resize_maps(maps["mvsa_depth"], maps["mvsa_normal"], maps["mvsa_confidence"], size)
+        return {"mvsa_depth": depth, "mvsa_normal": normal, "mvsa_confidence": confidence}
+
+
+# ----------------------------------------------------------------------------- datamanager
+
+
+@dataclass
+class MVSADatamanagerConfig(FullImageDatamanagerConfig):
+    """FullImageDatamanager that attaches the maps of `mvsa_splat precompute` to every batch."""
+
+    _target: Type = field(default_factory=lambda: MVSADatamanager)
+    mvsa_dir: Optional[Path] = None
+    """Folder with the precomputed maps (depth/, normal/, confidence/); default: DATA/mvsa."""
+    require_maps: bool = True
+    """Refuse to train when a training view has no MVSA depth (set False automatically when the
+    model does not regularise, i.e. --pipeline.model.regularise False)."""
+    normal_frame: NormalFrame = "opencv"
+    """Camera frame the model renders normals in; the maps (OpenCV on disk) are converted to it."""
+
+
+class MVSADatamanager(FullImageDatamanager[MVSADataset]):
+    """Full-image datamanager with MVSA maps; also trains on a CPU-only machine."""
+
+    config: MVSADatamanagerConfig
+
+    @property
+    def maps_dir(self) -> Path:
+        if self.config.mvsa_dir is not None:
+            return Path(self.config.mvsa_dir)
+        return capture_root(Path(self.config.dataparser.data)) / "mvsa"
+
+    @property
+    def depth_scale(self) -> float:
+        """Capture units -> nerfstudio units: the scale nerfstudio's dataparser applied to the poses."""
+        return float(self.train_dataparser_outputs.dataparser_scale) / _applied_scale(Path(self.config.dataparser.data))
+
+    def _make_dataset(self, outputs: DataparserOutputs, require: bool) -> MVSADataset:
+        maps_dir = self.maps_dir
+        return MVSADataset(
+            dataparser_outputs=outputs,
+            scale_factor=self.config.camera_res_scale_factor,
+            maps_dir=maps_dir if maps_dir.is_dir() or require else None,
+            depth_scale=self.depth_scale,
+            normal_frame=self.config.normal_frame,
+            require_maps=require,
+        )
+
+    def create_train_dataset(self) -> MVSADataset:
+        return self._make_dataset(self.train_dataparser_outputs, self.config.require_maps)
+
+    def create_eval_dataset(self) -> MVSADataset:
+        return self._make_dataset(self.dataparser.get_dataparser_outputs(split=self.test_split), False)
+
+    def _load_images(self, split: Literal["train", "eval"], cache_images_device: Literal["cpu", "gpu"]):
+        # nerfstudio's "cpu" cache pins memory, which needs a CUDA driver; without one the training
+        # device is the CPU, where the "gpu" branch (cache on the training device) is the same thing.
+        if cache_images_device == "cpu" and not torch.cuda.is_available():
+            cache_images_device = "gpu"
+        return super()._load_images(split, cache_images_device)
+
+
+def batch_maps(batch: Dict, device: Union[torch.device, str]) -> Optional[Dict[str, torch.Tensor]]:
+    """The MVSA maps of a batch on device, or None when the batch has none."""
+    if "mvsa_depth" not in batch:
+        return None
+    return {key: batch[key].to(device) for key in MAP_KEYS}
