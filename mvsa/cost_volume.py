@@ -1,0 +1,352 @@
+"""Plane-sweep cost volumes of MVSAnywhere: the hero view-agnostic metadata MLP and the dot volume.
+
+Both sweep ``D`` log-spaced fronto-parallel planes of the reference camera, warp every source
+view's matching features onto each plane (bilinear ``grid_sample``, zero padding, pixel centres at
+``+0.5``) and reduce over sources:
+
+- ``DotCostVolume``: the mean over sources of the masked feature dot product;
+- ``ViewAgnosticCostVolume`` (hero): an MLP 46 -> 32 -> 32 -> 2 on a per-source vector of
+  features and metadata; its two outputs are a score and a weight, the weights are soft-maxed
+  over sources and the scores summed with them, so any number of sources works.
+
+The official code loops over planes and sources with many small ops. Here planes are processed
+in chunks: all sources and several planes are warped with one ``grid_sample`` (planes stacked
+along the output height) and the MLP is three GEMMs on a channel-major ``[46, samples]`` buffer.
+The arithmetic is the same, so results agree to float rounding.
+
+Submodule and buffer names follow the official state dict: ``linear_ramp_1d11``,
+``backprojector.pix_coords_13N``, ``projector.eps`` and ``mlp.net.{0,2,4}``.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mvsa.depth_range import depth_planes as make_depth_planes
+
+# Per-source MLP input of the hero volume, in the official channel order (46 for C = 16).
+HERO_INPUT_CHANNELS = (
+    "src_feats[C]",
+    "cur_feats[C]",
+    "mask",
+    "(src_depth - min) / max",
+    "(plane_depth - min) / max",
+    "masked dot product",
+    "ray angle cosine",
+    "cur_ray[3]",
+    "src_ray[3]",
+    "pose_distance / max",
+    "rotation_measure",
+    "translation / max",
+)
+
+
+def hero_input_channels(feature_dims: int = 16) -> int:
+    return 2 * feature_dims + 1 + 1 + 1 + 1 + 1 + 3 + 3 + 3
+
+
+def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Homogeneous pixel centres [1, 3, H*W]: rows ``x + 0.5``, ``y + 0.5``, ``1``; x fastest."""
+    ys, xs = torch.meshgrid(
+        torch.arange(height, device=device, dtype=dtype),
+        torch.arange(width, device=device, dtype=dtype),
+        indexing="ij",
+    )
+    grid = torch.stack([xs + 0.5, ys + 0.5, torch.ones_like(xs)], dim=0)  # [3, H, W]
+    return grid.reshape(1, 3, height * width)
+
+
+class BackprojectDepth(nn.Module):
+    """Holds the matching-grid pixel centres (``pix_coords_13N``) and backprojects depths."""
+
+    def __init__(self, height: int, width: int) -> None:
+        super().__init__()
+        self.height = height
+        self.width = width
+        self.register_buffer("pix_coords_13N", pixel_grid(height, width))
+        self._other: dict[tuple, torch.Tensor] = {}
+
+    def reset_buffers(self) -> None:
+        self.pix_coords_13N = pixel_grid(self.height, self.width, device=self.pix_coords_13N.device)
+        self._other.clear()
+
+    def grid(self, height: int, width: int, device, dtype) -> torch.Tensor:
+        """Pixel grid for a feature map of this size (recomputed when it is not the stored one)."""
+        if (height, width) == (self.height, self.width) and self.pix_coords_13N.device == torch.device(device):
+            return self.pix_coords_13N.to(dtype)
+        key = (height, width, str(device), dtype)
+        if key not in self._other:
+            self._other = {key: pixel_grid(height, width, device=device, dtype=dtype)}
+        return self._other[key]
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # The grid is a function of the resolution only. A checkpoint made at another resolution
+        # (or the official 120x160 one in a model built for 384x512) keeps this model's grid.
+        key = prefix + "pix_coords_13N"
+        if key in state_dict and state_dict[key].shape != self.pix_coords_13N.shape:
+            state_dict[key] = self.pix_coords_13N.detach().clone()
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward(self, depth_b1hw: torch.Tensor, invK_b44: torch.Tensor) -> torch.Tensor:
+        """Camera points [B, 4, H*W] at the given depths (homogeneous)."""
+        h, w = depth_b1hw.shape[-2:]
+        rays = invK_b44[:, :3, :3] @ self.grid(h, w, depth_b1hw.device, depth_b1hw.dtype)
+        points = depth_b1hw.flatten(2) * rays
+        return torch.cat([points, torch.ones_like(points[:, :1])], dim=1)
+
+
+class Project3D(nn.Module):
+    """Pinhole projection with the official guard: depth ``z + eps``, no division when |z| <= eps."""
+
+    def __init__(self, eps: float = 1e-8) -> None:
+        super().__init__()
+        self.register_buffer("eps", torch.tensor(eps).view(1, 1, 1))
+
+    def reset_buffers(self) -> None:
+        self.eps = torch.tensor(1e-8, device=self.eps.device).view(1, 1, 1)
+
+    def divide(self, cam_xyz: torch.Tensor, dim: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(u, v, depth) from camera-frame points stacked along ``dim`` (depth includes eps)."""
+        x, y, z = cam_xyz.unbind(dim)
+        eps = self.eps.reshape(()).to(z.dtype)
+        depth = z + eps
+        scale = torch.where(z.abs() > eps, 1.0 / depth, torch.ones_like(depth))
+        return x * scale, y * scale, depth
+
+    def forward(self, points_b4N: torch.Tensor, K_b44: torch.Tensor, cam_T_world_b44: torch.Tensor) -> torch.Tensor:
+        cam = (K_b44 @ cam_T_world_b44)[:, :3] @ points_b4N
+        u, v, depth = self.divide(cam, dim=1)
+        return torch.stack([u, v, depth], dim=1)
+
+
+class MLP(nn.Module):
+    """Linear / LeakyReLU(0.01) stack without a final activation (``net.0, net.2, net.4``)."""
+
+    def __init__(self, channels: list[int]) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for i in range(len(channels) - 1):
+            layers.append(nn.Linear(channels[i], channels[i + 1]))
+            layers.append(nn.LeakyReLU(inplace=True))
+        self.net = nn.Sequential(*layers[:-1])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+    def forward_channels_first(self, x_cs: torch.Tensor, scratch: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """The same MLP on a channel-major [C_in, S] matrix (one GEMM per layer): [C_out, S]."""
+        linears = [m for m in self.net if isinstance(m, nn.Linear)]
+        h = x_cs
+        for i, lin in enumerate(linears):
+            out = None
+            if scratch is not None and i < len(scratch) and scratch[i].shape == (lin.out_features, h.shape[1]):
+                out = scratch[i]
+            w = lin.weight.to(h.dtype)
+            b = lin.bias.to(h.dtype)[:, None]
+            h = torch.addmm(b, w, h, out=out) if out is not None else torch.addmm(b, w, h)
+            if i < len(linears) - 1:
+                F.leaky_relu_(h, 0.01)
+        return h
+
+
+def pose_distance(pose_b44: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """DVMVS pose distance of relative poses: (combined, rotation measure, translation norm)."""
+    trace = pose_b44[..., :3, :3].diagonal(dim1=-2, dim2=-1).sum(-1)
+    r_measure = torch.sqrt(2 * (1 - torch.minimum(torch.ones_like(trace) * 3.0, trace) / 3))
+    t_measure = torch.linalg.vector_norm(pose_b44[..., :3, 3], dim=-1)
+    return torch.sqrt(t_measure**2 + r_measure**2), r_measure, t_measure
+
+
+def _normalise_over_sources(x_bk: torch.Tensor) -> torch.Tensor:
+    """x / max over sources, leaving all-zero rows as they are (official behaviour)."""
+    peak = x_bk.max(dim=1, keepdim=True).values
+    peak = torch.where((x_bk == 0).all(dim=1, keepdim=True), torch.ones_like(peak), peak)
+    return x_bk / peak
+
+
+class CostVolume(nn.Module):
+    """Shared plane-sweep machinery. Subclasses reduce the per-source matches of a chunk."""
+
+    returns_mask = False
+
+    def __init__(
+        self, matching_height: int, matching_width: int, num_depth_bins: int = 64, max_chunk_samples: int = 1 << 19
+    ) -> None:
+        super().__init__()
+        self.num_depth_bins = num_depth_bins
+        self.max_chunk_samples = max_chunk_samples
+        """Upper bound on (batch x sources x planes x pixels) processed at once (memory vs speed)."""
+        self.register_buffer("linear_ramp_1d11", torch.linspace(0, 1, num_depth_bins).view(1, -1, 1, 1))
+        self.backprojector = BackprojectDepth(matching_height, matching_width)
+        self.projector = Project3D()
+
+    def reset_buffers(self) -> None:
+        dev = self.linear_ramp_1d11.device
+        self.linear_ramp_1d11 = torch.linspace(0, 1, self.num_depth_bins, device=dev).view(1, -1, 1, 1)
+        self.backprojector.reset_buffers()
+        self.projector.reset_buffers()
+
+    def set_matching_size(self, height: int, width: int) -> None:
+        """Re-initialise the stored pixel grid for another matching resolution."""
+        dev = self.backprojector.pix_coords_13N.device
+        self.backprojector.height, self.backprojector.width = height, width
+        self.backprojector.pix_coords_13N = pixel_grid(height, width, device=dev)
+        self.backprojector._other.clear()
+
+    # -- geometry --------------------------------------------------------------------------
+
+    def _geometry(self, cur_invK, src_K, src_cam_T_cur_cam, height, width, dtype):
+        device = cur_invK.device
+        pix = self.backprojector.grid(height, width, device, dtype)  # [1, 3, N]
+        rays = cur_invK[:, :3, :3].to(dtype) @ pix  # [B, 3, N] camera rays at depth 1
+        proj = src_K.to(dtype) @ src_cam_T_cur_cam.to(dtype)  # [B, K, 4, 4]
+        # Projection of d * ray is d * (P33 @ ray) + P[:3, 3]: precompute P33 @ ray once.
+        proj_rays = proj[:, :, :3, :3] @ rays[:, None]  # [B, K, 3, N]
+        return rays.permute(1, 0, 2), proj_rays.permute(2, 0, 1, 3), proj[:, :, :3, 3].permute(2, 0, 1)
+
+    def _chunk_size(self, batch: int, num_src: int, num_pix: int) -> int:
+        return max(1, min(self.num_depth_bins, self.max_chunk_samples // max(1, batch * num_src * num_pix)))
+
+    def forward(
+        self,
+        cur_feats: torch.Tensor,  # [B, C, H, W]
+        src_feats: torch.Tensor,  # [B, K, C, H, W]
+        src_extrinsics: torch.Tensor,  # [B, K, 4, 4] src_cam_T_cur_cam
+        src_poses: torch.Tensor,  # [B, K, 4, 4] cur_cam_T_src_cam
+        src_Ks: torch.Tensor,  # [B, K, 4, 4] source matching K
+        cur_invK: torch.Tensor,  # [B, 4, 4] reference inverse matching K
+        min_depth: torch.Tensor,  # [B, 1, 1, 1]
+        max_depth: torch.Tensor,  # [B, 1, 1, 1]
+        return_mask: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(cost volume [B, D, H, W], lowest-cost depth [B, H, W], planes [B, D], mask [B, H, W] | None).
+
+        Higher is better: ``lowest_cost`` is the plane depth of the argmax. The mask (hero only,
+        as in the official code) is that of the farthest plane: some source sees the point in
+        front of it and some source projects it inside its image (2 px margin).
+        """
+        B, K, C, H, W = src_feats.shape
+        if cur_feats.shape != (B, C, H, W):
+            raise ValueError(f"cost volume: reference features {tuple(cur_feats.shape)} vs sources {tuple(src_feats.shape)}")
+        dtype = cur_feats.dtype
+        N = H * W
+        D = self.num_depth_bins
+        min_b = min_depth.reshape(B).to(dtype)
+        max_b = max_depth.reshape(B).to(dtype)
+        planes = make_depth_planes(min_b, max_b, D)  # [B, D]
+
+        rays_3bn, proj_rays_3bkn, proj_t_3bk = self._geometry(cur_invK, src_Ks, src_extrinsics, H, W, dtype)
+        uv_scale = torch.tensor([1 / W, 1 / H], dtype=dtype, device=cur_feats.device)
+        src_flat = src_feats.reshape(B * K, C, H, W)
+        state = self._prepare(cur_feats, src_poses, min_b, max_b, rays_3bn)
+
+        volume = cur_feats.new_empty(B, D, N)
+        mask_out = None
+        step = self._chunk_size(B, K, N)
+        for d0 in range(0, D, step):
+            d1 = min(D, d0 + step)
+            dc = d1 - d0
+            planes_c = planes[:, d0:d1]  # [B, dc]
+            cam = torch.addcmul(
+                proj_t_3bk[..., None, None], proj_rays_3bkn[:, :, :, None, :], planes_c[None, :, None, :, None]
+            )  # [3, B, K, dc, N]
+            u, v, z_eps = self.projector.divide(cam, dim=0)  # each [B, K, dc, N]
+            del cam
+            grid = torch.stack([2 * u * uv_scale[0] - 1, 2 * v * uv_scale[1] - 1], dim=-1)
+            warped = F.grid_sample(
+                src_flat, grid.view(B * K, dc * H, W, 2), mode="bilinear", padding_mode="zeros", align_corners=False
+            ).view(B, K, C, dc, N)
+            del grid
+            valid = z_eps > 0  # [B, K, dc, N]
+            volume[:, d0:d1] = self._reduce(state, warped, valid, z_eps, planes_c, rays_3bn)
+            if return_mask and self.returns_mask and d1 == D:
+                last_valid = valid[:, :, -1]
+                u_l, v_l = u[:, :, -1], v[:, :, -1]
+                in_bounds = (u_l > 2) & (u_l < W - 2) & (v_l > 2) & (v_l < H - 2)
+                mask_out = last_valid.any(dim=1) & in_bounds.any(dim=1)
+                mask_out = mask_out.view(B, H, W)
+            del warped, valid, u, v, z_eps
+
+        volume = volume.view(B, D, H, W)
+        best = volume.argmax(dim=1)  # [B, H, W]
+        lowest_cost = torch.gather(planes, 1, best.view(B, -1)).view(B, H, W)
+        return volume, lowest_cost, planes, mask_out
+
+    def _prepare(self, cur_feats, src_poses, min_b, max_b, rays_3bn) -> dict:
+        return {"cur": cur_feats.flatten(2)}  # [B, C, N]
+
+    def _reduce(self, state, warped, valid, z_eps, planes_c, rays_3bn) -> torch.Tensor:
+        raise NotImplementedError
+
+
+class DotCostVolume(CostVolume):
+    """Mean over sources of the dot product of warped source and reference features."""
+
+    def _reduce(self, state, warped, valid, z_eps, planes_c, rays_3bn) -> torch.Tensor:
+        dots = (warped * state["cur"][:, None, :, None, :]).sum(dim=2) * valid.to(warped.dtype)  # [B, K, dc, N]
+        return dots.mean(dim=1)
+
+
+class ViewAgnosticCostVolume(CostVolume):
+    """Hero volume: a per-source metadata MLP, soft-max weights over sources, weighted scores."""
+
+    returns_mask = True
+
+    def __init__(
+        self,
+        matching_height: int,
+        matching_width: int,
+        num_depth_bins: int = 64,
+        matching_dim_size: int = 16,
+        mlp_channels: tuple[int, ...] = (46, 32, 32, 2),
+        max_chunk_samples: int = 1 << 19,
+    ) -> None:
+        super().__init__(matching_height, matching_width, num_depth_bins, max_chunk_samples)
+        expected = hero_input_channels(matching_dim_size)
+        if mlp_channels[0] != expected or mlp_channels[-1] != 2:
+            raise ValueError(f"hero MLP channels {list(mlp_channels)}: input must be {expected}, output 2")
+        self.feature_dims = matching_dim_size
+        self.mlp = MLP(list(mlp_channels))
+
+    def _prepare(self, cur_feats, src_poses, min_b, max_b, rays_3bn) -> dict:
+        B, K = src_poses.shape[:2]
+        dist, r_measure, t_measure = pose_distance(src_poses.to(cur_feats.dtype))  # [B, K] each
+        pose_meta = torch.stack([_normalise_over_sources(dist), r_measure, _normalise_over_sources(t_measure)])
+        return {
+            "cur": cur_feats.flatten(2).permute(1, 0, 2),  # [C, B, N]
+            "pose_meta": pose_meta,  # [3, B, K]
+            "src_centres": src_poses[:, :, :3, 3].to(cur_feats.dtype).permute(2, 0, 1),  # [3, B, K]
+            "min": min_b,
+            "max": max_b,
+            "scratch": None,
+        }
+
+    def _reduce(self, state, warped, valid, z_eps, planes_c, rays_3bn) -> torch.Tensor:
+        B, K, C, dc, N = warped.shape
+        S = B * K * dc * N
+        f = self.feature_dims
+        buf = warped.new_empty(hero_input_channels(f), B, K, dc, N)
+        buf[:f] = warped.permute(2, 0, 1, 3, 4)
+        buf[f : 2 * f] = state["cur"][:, :, None, None, :]
+        mask = valid.to(warped.dtype)
+        buf[2 * f] = mask
+        mn = state["min"].view(B, 1, 1, 1)
+        mx = state["max"].view(B, 1, 1, 1)
+        buf[2 * f + 1] = (z_eps - mn) / mx
+        buf[2 * f + 2] = ((planes_c - state["min"][:, None]) / state["max"][:, None])[:, None, :, None]
+        torch.sum(buf[:f] * buf[f : 2 * f], dim=0, out=buf[2 * f + 3])
+        buf[2 * f + 3] *= mask
+        points = rays_3bn[:, :, None, None, :] * planes_c[None, :, None, :, None]  # [3, B, 1, dc, N]
+        cur_rays = F.normalize(points, dim=0)
+        src_rays = F.normalize(points - state["src_centres"][..., None, None], dim=0)  # [3, B, K, dc, N]
+        buf[2 * f + 4] = F.cosine_similarity(cur_rays, src_rays, dim=0, eps=1e-5)
+        buf[2 * f + 5 : 2 * f + 8] = cur_rays
+        buf[2 * f + 8 : 2 * f + 11] = src_rays
+        buf[2 * f + 11 : 2 * f + 14] = state["pose_meta"][..., None, None]
+        del points, cur_rays, src_rays, mask
+
+        out = self.mlp.forward_channels_first(buf.view(-1, S)).view(2, B, K, dc, N)
+        weights = torch.softmax(out[1], dim=1)
+        return (weights * out[0]).sum(dim=1)  # [B, dc, N]

@@ -1,0 +1,666 @@
+"""MVSAnywhere: the network, one forward pass, and ``predict`` (preprocessing + the depth cascade).
+
+Children are named as in the official ``DepthModel`` state dict: ``encoder`` (mono DINOv2),
+``cost_volume_net`` (patchifier + CV ViT), ``depth_decoder`` (DPT), ``cost_volume`` and
+``matching_model``. The training-only buffers ``compute_normals.*`` / ``mv_depth_loss.*`` of the
+official model are not part of this one.
+
+Conventions: OpenCV cameras (x right, y down, z forward), ``world_T_cam`` camera-to-world, K at
+the image resolution with pixel centres at +0.5, depth = z in the units of the poses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mvsa.combiner import CostVolumeViT
+from mvsa.cost_volume import DotCostVolume, ViewAgnosticCostVolume
+from mvsa.decoder import DPTHead
+from mvsa.depth_range import depth_from_logits, heuristic_depth_range, refine_depth_range
+from mvsa.encoders import MatchingEncoder, MonoEncoder
+from mvsa.prediction import MVSAPrediction
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+RESOLUTION_MULTIPLE = 16
+
+
+class MVSAInputError(ValueError):
+    """Inputs of the wrong shape, type, range or resolution."""
+
+
+class UnsupportedResolutionError(MVSAInputError):
+    """A model resolution the network cannot run at."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class VitConfig:
+    embed_dim: int = 768
+    """Token width of both ViTs (ViT-B)."""
+    depth: int = 12
+    """Number of transformer blocks."""
+    num_heads: int = 12
+    """Attention heads."""
+    mlp_ratio: float = 4.0
+    """Hidden width of the block MLP / embed_dim."""
+    patch_size: int = 14
+    """DINOv2 patch size."""
+    pos_grid: int = 37
+    """Side of the learned position-embedding grid (518 px / 14)."""
+    interpolate_offset: float = 0.1
+    """DINOv2's offset added to the token grid when resizing the position embedding."""
+
+
+@dataclass
+class MVSAConfig:
+    kind: str = "hero"
+    """Model name: "hero" or "dot"."""
+    cost_volume: str = "view_agnostic_mlp"
+    """Cost volume: "view_agnostic_mlp" (hero metadata MLP) or "dot" (mean dot product)."""
+    resolution: tuple[int, int] = (480, 640)
+    """Model input (H, W) in pixels; multiples of 16. Images are resized to it."""
+    num_depth_planes: int = 64
+    """Log-spaced planes in the cost volume."""
+    matching_scale: float = 0.25
+    """Resolution of the matching features / cost volume relative to the input."""
+    matching_feature_dims: int = 16
+    """Channels of the matching features."""
+    mlp_channels: tuple[int, ...] = (46, 32, 32, 2)
+    """Hero MLP widths (input = 2 x features + 14 metadata channels); unused by "dot"."""
+    vit: VitConfig = field(default_factory=VitConfig)
+    """The two DINOv2 ViTs."""
+    mono_layers: tuple[int, ...] = (0, 2, 4, 5, 8, 11)
+    """Mono ViT blocks returned; the first two feed the patchifier, the rest the fusers."""
+    fused_blocks: tuple[int, ...] = (2, 5, 8, 11)
+    """CV-ViT blocks that get mono features added before them."""
+    cv_output_blocks: tuple[int, ...] = (2, 5, 8, 11)
+    """CV-ViT blocks whose tokens feed the DPT head."""
+    patch_embed_channels: tuple[int, ...] = (128, 256)
+    """Patchifier widths at 1/4 and 1/8."""
+    patch_embed_projections: tuple[int, ...] = (96, 192)
+    """Widths of the mono features injected at 1/4 and 1/8."""
+    dpt_features: int = 128
+    """DPT fusion width."""
+    dpt_out_channels: tuple[int, ...] = (96, 192, 384, 768)
+    """DPT reassemble widths."""
+    dpt_head_features: int = 32
+    """Hidden width of each output head."""
+    prediction_scale: float = 1.0
+    """Output s0 resolution relative to the input."""
+    max_cost_volume_chunk: int = 1 << 19
+    """Samples (batch x sources x planes x pixels) the cost volume processes at once."""
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> MVSAConfig:
+        data = dict(data)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown MVSA config keys {sorted(unknown)}; known: {sorted(known)}")
+        if "vit" in data:
+            data["vit"] = VitConfig(**data["vit"])
+        for key in ("resolution", "mlp_channels", "mono_layers", "fused_blocks", "cv_output_blocks",
+                    "patch_embed_channels", "patch_embed_projections", "dpt_out_channels"):
+            if key in data:
+                data[key] = tuple(data[key])
+        return cls(**data)
+
+
+def config_path(kind: str) -> Path:
+    """The packaged ``configs/mvsa_<kind>.yaml``."""
+    name = f"mvsa_{kind}.yaml"
+    try:
+        candidate = resources.files("mvsa_configs") / name
+        if candidate.is_file():
+            return Path(str(candidate))
+    except (ModuleNotFoundError, TypeError):
+        pass
+    return Path(__file__).resolve().parents[1] / "configs" / name
+
+
+def load_config(kind: str = "hero") -> MVSAConfig:
+    import yaml
+
+    path = config_path(kind)
+    if not path.is_file():
+        raise FileNotFoundError(f"no MVSA config for kind {kind!r} at {path}; kinds are 'hero' and 'dot'")
+    with open(path) as f:
+        return MVSAConfig.from_dict(yaml.safe_load(f))
+
+
+def check_resolution(resolution: Sequence[int]) -> tuple[int, int]:
+    if len(resolution) != 2:
+        raise UnsupportedResolutionError(f"resolution must be (H, W), got {resolution!r}")
+    h, w = (int(v) for v in resolution)
+    if h <= 0 or w <= 0 or h % RESOLUTION_MULTIPLE or w % RESOLUTION_MULTIPLE or min(h, w) < 64:
+        raise UnsupportedResolutionError(
+            f"MVSA resolution {h}x{w} (HxW) is not supported: both sides must be multiples of "
+            f"{RESOLUTION_MULTIPLE} and at least 64 (e.g. 480x640, 384x512)"
+        )
+    return h, w
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs of one forward pass
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class MVSAInputs:
+    """Everything a forward pass needs, at the model resolution (what the official dataset feeds).
+
+    Images are ImageNet-normalised; K_matching is the K of the matching grid (fx, cx, fy, cy
+    scaled by matching_scale, no half-pixel shift). Images may be None when features are given.
+    """
+
+    ref_image: torch.Tensor | None  # [B, 3, H, W]
+    src_images: torch.Tensor | None  # [B, M, 3, H, W]
+    ref_invK_matching: torch.Tensor  # [B, 4, 4]
+    src_K_matching: torch.Tensor  # [B, M, 4, 4]
+    ref_world_T_cam: torch.Tensor  # [B, 4, 4]
+    ref_cam_T_world: torch.Tensor  # [B, 4, 4]
+    src_world_T_cam: torch.Tensor  # [B, M, 4, 4]
+    src_cam_T_world: torch.Tensor  # [B, M, 4, 4]
+
+    @property
+    def batch_size(self) -> int:
+        return self.ref_world_T_cam.shape[0]
+
+    @property
+    def num_sources(self) -> int:
+        return self.src_world_T_cam.shape[1]
+
+
+def _to_tensor(x, name: str) -> torch.Tensor:
+    if isinstance(x, torch.Tensor):
+        return x
+    if isinstance(x, np.ndarray):
+        return torch.from_numpy(np.ascontiguousarray(x))
+    raise MVSAInputError(f"{name}: expected a torch.Tensor or numpy array, got {type(x).__name__}")
+
+
+def _as_4x4(K: torch.Tensor) -> torch.Tensor:
+    if K.shape[-2:] == (4, 4):
+        return K.clone()
+    if K.shape[-2:] != (3, 3):
+        raise MVSAInputError(f"intrinsics must be [..., 3, 3] or [..., 4, 4], got {tuple(K.shape)}")
+    out = torch.zeros(*K.shape[:-2], 4, 4, dtype=K.dtype, device=K.device)
+    out[..., :3, :3] = K
+    out[..., 3, 3] = 1
+    return out
+
+
+def _check_finite(t: torch.Tensor, name: str) -> None:
+    if t.is_floating_point() and not torch.isfinite(t).all():
+        raise MVSAInputError(f"{name} contains NaN or infinite values")
+
+
+def _inverse_pose(world_T_cam: torch.Tensor) -> torch.Tensor:
+    """cam_T_world in float64 then cast back, as the official dataset computes it."""
+    return torch.linalg.inv(world_T_cam.double()).to(world_T_cam.dtype)
+
+
+# ---------------------------------------------------------------------------------------------
+# The model
+# ---------------------------------------------------------------------------------------------
+
+
+class MVSA(nn.Module):
+    """MVSAnywhere depth network (hero or dot)."""
+
+    def __init__(self, config: MVSAConfig) -> None:
+        super().__init__()
+        self.config = config
+        h, w = check_resolution(config.resolution)
+        vit = dataclasses.asdict(config.vit)
+        n_embed = len(config.mono_layers) - len(config.fused_blocks)
+        if n_embed != 2:
+            raise ValueError("MVSA config: mono_layers must be 2 patchifier layers + one per fused block")
+        self.encoder = MonoEncoder(config.mono_layers, **vit)
+        self.cost_volume_net = CostVolumeViT(
+            num_ch_cv=config.num_depth_planes,
+            fused_blocks=config.fused_blocks,
+            output_blocks=config.cv_output_blocks,
+            num_ch_outs=config.patch_embed_channels,
+            num_ch_proj=config.patch_embed_projections,
+            **vit,
+        )
+        self.depth_decoder = DPTHead(
+            in_channels=config.vit.embed_dim,
+            features=config.dpt_features,
+            out_channels=config.dpt_out_channels,
+            head_features=config.dpt_head_features,
+            prediction_scale=config.prediction_scale,
+        )
+        mh, mw = self._matching_size(h, w)
+        if config.cost_volume == "view_agnostic_mlp":
+            self.cost_volume = ViewAgnosticCostVolume(
+                mh, mw, config.num_depth_planes, config.matching_feature_dims, tuple(config.mlp_channels),
+                max_chunk_samples=config.max_cost_volume_chunk,
+            )
+        elif config.cost_volume == "dot":
+            self.cost_volume = DotCostVolume(mh, mw, config.num_depth_planes, max_chunk_samples=config.max_cost_volume_chunk)
+        else:
+            raise ValueError(f"unknown cost volume {config.cost_volume!r}: use 'view_agnostic_mlp' or 'dot'")
+        self.matching_model = MatchingEncoder(config.matching_feature_dims)
+        self._resolution = (h, w)
+        self.eval()
+
+    # -- properties ------------------------------------------------------------------------
+
+    @property
+    def kind(self) -> str:
+        return self.config.kind
+
+    @property
+    def resolution(self) -> tuple[int, int]:
+        """Model input (H, W). Setting it re-initialises the cost volume's pixel grid."""
+        return self._resolution
+
+    @resolution.setter
+    def resolution(self, value: Sequence[int]) -> None:
+        h, w = check_resolution(value)
+        self._resolution = (h, w)
+        self.config = dataclasses.replace(self.config, resolution=(h, w))
+        self.cost_volume.set_matching_size(*self._matching_size(h, w))
+
+    def _matching_size(self, h: int, w: int) -> tuple[int, int]:
+        return int(h * self.config.matching_scale), int(w * self.config.matching_scale)
+
+    @property
+    def device(self) -> torch.device:
+        return self.matching_model.net[0].weight.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.matching_model.net[0].weight.dtype
+
+    def reset_buffers(self) -> None:
+        """Recompute every non-learned buffer (after ``to_empty``): grids, filters, BN stats."""
+        for module in self.modules():
+            if module is not self and hasattr(module, "reset_buffers"):
+                module.reset_buffers()
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                module.reset_running_stats()
+
+    # -- building blocks (cacheable per frame) ----------------------------------------------
+
+    def matching_features(self, images_n3hw: torch.Tensor) -> torch.Tensor:
+        """Matching features [N, C, H/4, W/4] of normalised images, one frame at a time."""
+        return torch.cat([self.matching_model(img[None]) for img in images_n3hw], dim=0)
+
+    def mono_features(self, image_b3hw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The mono DINOv2 layers: list of 6 (tokens [B, (H/16)(W/16), D], cls [B, D])."""
+        return self.encoder(image_b3hw)
+
+    # -- one pass ----------------------------------------------------------------------------
+
+    def forward(
+        self,
+        inputs: MVSAInputs,
+        min_depth: torch.Tensor | None = None,
+        max_depth: torch.Tensor | None = None,
+        *,
+        mono_feats: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+        ref_matching_feats: torch.Tensor | None = None,
+        src_matching_feats: torch.Tensor | None = None,
+        return_mask: bool = True,
+        return_intermediates: bool = False,
+    ) -> dict[str, Any]:
+        """One pass of the network (the official ``DepthModel.forward`` without refinement).
+
+        ``min_depth``/``max_depth`` ([B] or [B, 1, 1, 1]) default to the pose heuristic.
+        Features not given are computed (matching: unbatched, as the official test path).
+        Returns official output names: ``depth_pred_s{0..3}_b1hw``, ``log_depth_pred_*``,
+        ``sky_pred_*`` (probabilities), ``lowest_cost_bhw``, ``overall_mask_bhw`` (hero),
+        ``min_depth``/``max_depth`` [B, 1, 1, 1], ``depth_planes_bd``, ``cost_volume_bdhw``,
+        and the features used (``mono_feats``, ``ref_matching_feats``, ``src_matching_feats``);
+        with ``return_intermediates`` also ``cv_feats`` (the 4 CV-ViT (tokens, cls) pairs).
+        """
+        B, M = inputs.batch_size, inputs.num_sources
+        H, W = self.resolution
+        if inputs.ref_image is not None and tuple(inputs.ref_image.shape[-2:]) != (H, W):
+            raise MVSAInputError(f"forward: images must be {H}x{W} (model.resolution), got {tuple(inputs.ref_image.shape[-2:])}")
+        if mono_feats is None:
+            mono_feats = self.mono_features(self._need(inputs.ref_image, "ref_image"))
+        if ref_matching_feats is None or src_matching_feats is None:
+            ref_img = self._need(inputs.ref_image, "ref_image")
+            src_img = self._need(inputs.src_images, "src_images")
+            frames = torch.cat([ref_img[:, None], src_img], dim=1).flatten(0, 1)
+            feats = self.matching_features(frames).unflatten(0, (B, M + 1))
+            ref_matching_feats = feats[:, 0] if ref_matching_feats is None else ref_matching_feats
+            src_matching_feats = feats[:, 1:].contiguous() if src_matching_feats is None else src_matching_feats
+
+        geo_dtype = torch.promote_types(inputs.ref_world_T_cam.dtype, torch.float32)
+        device_type = inputs.ref_world_T_cam.device.type
+        with torch.autocast(device_type, enabled=False):
+            src_K = inputs.src_K_matching.to(geo_dtype)
+            if min_depth is None or max_depth is None:
+                full_res_fx = src_K[:, 0, 0, 0] / self.config.matching_scale
+                h_min, h_max = heuristic_depth_range(
+                    inputs.ref_world_T_cam.to(geo_dtype), inputs.src_cam_T_world.to(geo_dtype), full_res_fx, W
+                )
+                min_depth = h_min if min_depth is None else min_depth
+                max_depth = h_max if max_depth is None else max_depth
+            min_depth = torch.as_tensor(min_depth, dtype=geo_dtype, device=src_K.device).reshape(-1, 1, 1, 1)
+            max_depth = torch.as_tensor(max_depth, dtype=geo_dtype, device=src_K.device).reshape(-1, 1, 1, 1)
+            if min_depth.shape[0] != B or max_depth.shape[0] != B:
+                raise MVSAInputError(f"depth range needs one value per reference frame ({B}), got {min_depth.shape[0]}")
+            if not bool((min_depth > 0).all() and (max_depth > min_depth).all()):
+                raise MVSAInputError("depth range must satisfy 0 < min_depth < max_depth")
+
+            src_cam_T_cur_cam = inputs.src_cam_T_world.to(geo_dtype) @ inputs.ref_world_T_cam.to(geo_dtype)[:, None]
+            cur_cam_T_src_cam = inputs.ref_cam_T_world.to(geo_dtype)[:, None] @ inputs.src_world_T_cam.to(geo_dtype)
+            cost_volume, lowest_cost, planes, overall_mask = self.cost_volume(
+                ref_matching_feats.to(geo_dtype),
+                src_matching_feats.to(geo_dtype),
+                src_cam_T_cur_cam,
+                cur_cam_T_src_cam,
+                src_K,
+                inputs.ref_invK_matching.to(geo_dtype),
+                min_depth,
+                max_depth,
+                return_mask=return_mask,
+            )
+
+        cv_feats = self.cost_volume_net(cost_volume.to(self._compute_dtype(cost_volume)), mono_feats)
+        raw = self.depth_decoder(cv_feats, H // 16, W // 16)
+
+        out: dict[str, Any] = {}
+        with torch.autocast(device_type, enabled=False):
+            for i in range(4):
+                logits = raw[f"log_depth_pred_s{i}_b1hw"].float()
+                log_depth = torch.log(min_depth) + torch.log(max_depth / min_depth) * torch.sigmoid(logits)
+                out[f"log_depth_pred_s{i}_b1hw"] = log_depth
+                out[f"depth_pred_s{i}_b1hw"] = torch.exp(log_depth)
+            for i in range(4):
+                out[f"sky_pred_s{i}_b1hw"] = torch.sigmoid(raw[f"sky_pred_s{i}_b1hw"].float())
+        out["lowest_cost_bhw"] = lowest_cost
+        out["overall_mask_bhw"] = overall_mask
+        out["min_depth"] = min_depth
+        out["max_depth"] = max_depth
+        out["depth_planes_bd"] = planes
+        out["cost_volume_bdhw"] = cost_volume
+        out["mono_feats"] = mono_feats
+        out["ref_matching_feats"] = ref_matching_feats
+        out["src_matching_feats"] = src_matching_feats
+        if return_intermediates:
+            out["cv_feats"] = cv_feats
+        return out
+
+    @staticmethod
+    def _need(t: torch.Tensor | None, name: str) -> torch.Tensor:
+        if t is None:
+            raise MVSAInputError(f"forward: {name} is needed when its features are not given")
+        return t
+
+    @staticmethod
+    def _compute_dtype(t: torch.Tensor) -> torch.dtype:
+        if torch.is_autocast_enabled(t.device.type):
+            return torch.get_autocast_dtype(t.device.type)
+        return t.dtype
+
+    # -- preprocessing -----------------------------------------------------------------------
+
+    def preprocess_images(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 / float-in-[0, 1] images [..., 3, h, w] -> ImageNet-normalised at model.resolution."""
+        if images.shape[-3] != 3:
+            raise MVSAInputError(f"images must be [..., 3, H, W] RGB, got {tuple(images.shape)}")
+        lead = images.shape[:-3]
+        x = images.reshape(-1, *images.shape[-3:])
+        dtype = self.dtype if self.dtype.is_floating_point else torch.float32
+        if x.dtype == torch.uint8:
+            x = x.to(dtype) / 255
+        elif x.is_floating_point():
+            _check_finite(x, "images")
+            if float(x.min()) < -1e-3 or float(x.max()) > 1 + 1e-3:
+                raise MVSAInputError("float images must be in [0, 1] (or pass uint8)")
+            x = x.to(dtype)
+        else:
+            raise MVSAInputError(f"images must be uint8 or float, got {x.dtype}")
+        H, W = self.resolution
+        if tuple(x.shape[-2:]) != (H, W):
+            x = F.interpolate(x, size=(H, W), mode="bilinear", align_corners=False, antialias=True)
+        mean = torch.tensor(IMAGENET_MEAN, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+        std = torch.tensor(IMAGENET_STD, dtype=x.dtype, device=x.device).view(1, 3, 1, 1)
+        x = (x - mean) / std
+        return x.reshape(*lead, 3, H, W)
+
+    def matching_K(self, K: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
+        """K [..., 3|4, 3|4] at ``image_hw`` -> 4x4 K of the matching grid (rows 0/1 scaled)."""
+        H, W = self.resolution
+        h, w = image_hw
+        K4 = _as_4x4(K)
+        s = self.config.matching_scale
+        K4[..., 0, :] *= (s * W) / w
+        K4[..., 1, :] *= (s * H) / h
+        return K4
+
+    def prepare_inputs(
+        self,
+        ref_image: torch.Tensor,  # [B, 3, h, w]
+        src_images: torch.Tensor,  # [B, M, 3, h, w]
+        K: torch.Tensor,  # [B, 3, 3] or [B, 4, 4] at (h, w)
+        ref_world_T_cam: torch.Tensor,  # [B, 4, 4]
+        src_world_T_cam: torch.Tensor,  # [B, M, 4, 4]
+        src_K: torch.Tensor | None = None,  # [B, M, 3|4, 3|4]; default: K for every source
+        image_hw: tuple[int, int] | None = None,
+    ) -> MVSAInputs:
+        """Batched tensors on the model's device as the official test path sees them."""
+        device = self.device
+        h, w = image_hw if image_hw is not None else tuple(ref_image.shape[-2:])
+        B, M = src_world_T_cam.shape[:2]
+        geo = torch.float64 if self.dtype == torch.float64 else torch.float32
+        K = K.to(device=device, dtype=geo)
+        src_K = K[:, None].expand(B, M, *K.shape[-2:]) if src_K is None else src_K.to(device=device, dtype=geo)
+        K_m = self.matching_K(K, (h, w))
+        src_K_m = self.matching_K(src_K, (h, w))
+        ref_pose = ref_world_T_cam.to(device=device, dtype=geo)
+        src_pose = src_world_T_cam.to(device=device, dtype=geo)
+        return MVSAInputs(
+            ref_image=self.preprocess_images(ref_image.to(device)) if ref_image is not None else None,
+            src_images=self.preprocess_images(src_images.to(device)) if src_images is not None else None,
+            ref_invK_matching=torch.linalg.inv(K_m),
+            src_K_matching=src_K_m,
+            ref_world_T_cam=ref_pose,
+            ref_cam_T_world=_inverse_pose(ref_pose),
+            src_world_T_cam=src_pose,
+            src_cam_T_world=_inverse_pose(src_pose),
+        )
+
+    # -- the cascade ---------------------------------------------------------------------------
+
+    @torch.inference_mode()
+    def predict(
+        self,
+        ref_image,
+        src_images,
+        K,
+        ref_world_T_cam,
+        src_world_T_cam,
+        depth_range=None,
+        num_refinements: int = 1,
+        src_K=None,
+        *,
+        ref_matching_feats: torch.Tensor | None = None,
+        src_matching_feats: torch.Tensor | None = None,
+        mono_feats: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+        precision: str = "fp32",
+        return_intermediates: bool = False,
+    ) -> MVSAPrediction:
+        """Depth of each reference frame from its posed source views.
+
+        Args:
+            ref_image: [B, 3, h, w] (or [3, h, w]) uint8 or float in [0, 1]; any size, resized
+                (bilinear) to ``model.resolution``; outputs come back at (h, w).
+            src_images: [B, M, 3, h, w] (or [M, 3, h, w]), same size as the reference.
+            K: [B, 3, 3] / [3, 3] (or 4x4) at (h, w), pixel centres at +0.5.
+            ref_world_T_cam / src_world_T_cam: [B, 4, 4] / [B, M, 4, 4] OpenCV camera-to-world.
+            depth_range: None for the pose heuristic, or (min, max) (floats or [B] tensors)
+                used as is for the first pass; the cascade then refines it ``num_refinements``
+                times (pass ``num_refinements=0`` to keep it for the only pass).
+            num_refinements: extra passes, each with the range refined from the previous depth.
+            src_K: per-source intrinsics [B, M, 3, 3] (default: K).
+            ref_matching_feats / src_matching_feats / mono_feats: precomputed features
+                ([B, C, h/4, w/4], [B, M, C, ...], ``mono_features`` output) or None.
+            precision: "fp32" or "bf16" (autocast for the networks; geometry stays fp32).
+        """
+        unbatched = False
+        ref_image = _to_tensor(ref_image, "ref_image")
+        src_images = _to_tensor(src_images, "src_images")
+        K = _to_tensor(K, "K")
+        ref_world_T_cam = _to_tensor(ref_world_T_cam, "ref_world_T_cam")
+        src_world_T_cam = _to_tensor(src_world_T_cam, "src_world_T_cam")
+        if ref_image.dim() == 3:
+            unbatched = True
+            ref_image, src_images = ref_image[None], src_images[None]
+            K, ref_world_T_cam, src_world_T_cam = K[None], ref_world_T_cam[None], src_world_T_cam[None]
+            src_K = None if src_K is None else _to_tensor(src_K, "src_K")[None]
+        elif src_K is not None:
+            src_K = _to_tensor(src_K, "src_K")
+        self._check_predict_shapes(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K)
+        if precision not in ("fp32", "bf16"):
+            raise MVSAInputError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        h, w = ref_image.shape[-2:]
+        B = ref_image.shape[0]
+
+        inputs = self.prepare_inputs(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K)
+        min_depth = max_depth = None
+        if depth_range is not None:
+            min_depth = torch.as_tensor(depth_range[0], dtype=torch.float32).reshape(-1).expand(B)
+            max_depth = torch.as_tensor(depth_range[1], dtype=torch.float32).reshape(-1).expand(B)
+
+        device_type = self.device.type
+        autocast = (
+            torch.autocast(device_type, dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
+        )
+        passes: list[dict[str, Any]] = []
+        ranges = []
+        with autocast:
+            for p in range(num_refinements + 1):
+                out = self(
+                    inputs, min_depth, max_depth,
+                    mono_feats=mono_feats, ref_matching_feats=ref_matching_feats, src_matching_feats=src_matching_feats,
+                    return_intermediates=return_intermediates,
+                )
+                mono_feats = out.pop("mono_feats")
+                ref_matching_feats = out.pop("ref_matching_feats")
+                src_matching_feats = out.pop("src_matching_feats")
+                if return_intermediates:
+                    out["mono_feats"] = mono_feats
+                    out["ref_matching_feats"] = ref_matching_feats
+                    out["src_matching_feats"] = src_matching_feats
+                passes.append(out)
+                ranges.append((out["min_depth"].reshape(B), out["max_depth"].reshape(B)))
+                if p < num_refinements:
+                    with torch.autocast(device_type, enabled=False):
+                        min_depth, max_depth = refine_depth_range(out["depth_pred_s0_b1hw"], out["min_depth"], out["max_depth"])
+
+        last = passes[-1]
+        depth = self._to_input_size(last["depth_pred_s0_b1hw"], (h, w))[:, 0]
+        sky = self._to_input_size(last["sky_pred_s0_b1hw"], (h, w))[:, 0]
+        if unbatched:
+            depth, sky = depth[0], sky[0]
+        return MVSAPrediction(depth=depth, sky=sky, depth_ranges=ranges, outputs=passes)
+
+    @staticmethod
+    def _to_input_size(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+        if tuple(x.shape[-2:]) == tuple(hw):
+            return x
+        return F.interpolate(x, size=hw, mode="bilinear", align_corners=False)
+
+    @staticmethod
+    def _check_predict_shapes(ref_image, src_images, K, ref_pose, src_pose, src_K) -> None:
+        if ref_image.dim() != 4 or src_images.dim() != 5:
+            raise MVSAInputError(
+                f"ref_image must be [B, 3, H, W] and src_images [B, M, 3, H, W]; got {tuple(ref_image.shape)} "
+                f"and {tuple(src_images.shape)}"
+            )
+        B, M = src_images.shape[:2]
+        if M < 1:
+            raise MVSAInputError("MVSA needs at least one source view")
+        if ref_image.shape[0] != B or src_images.shape[-3:] != ref_image.shape[-3:]:
+            raise MVSAInputError(f"source images {tuple(src_images.shape)} do not match the reference {tuple(ref_image.shape)}")
+        if K.shape[0] != B or K.shape[-2:] not in ((3, 3), (4, 4)):
+            raise MVSAInputError(f"K must be [B, 3, 3] with B = {B}, got {tuple(K.shape)}")
+        if tuple(ref_pose.shape) != (B, 4, 4) or tuple(src_pose.shape) != (B, M, 4, 4):
+            raise MVSAInputError(
+                f"poses must be [B, 4, 4] and [B, M, 4, 4] = [{B}, 4, 4], [{B}, {M}, 4, 4]; got "
+                f"{tuple(ref_pose.shape)} and {tuple(src_pose.shape)}"
+            )
+        if src_K is not None and (src_K.shape[:2] != (B, M) or src_K.shape[-2:] not in ((3, 3), (4, 4))):
+            raise MVSAInputError(f"src_K must be [B, M, 3, 3] = [{B}, {M}, 3, 3], got {tuple(src_K.shape)}")
+        for t, name in ((K, "K"), (ref_pose, "ref_world_T_cam"), (src_pose, "src_world_T_cam")):
+            _check_finite(t, name)
+
+
+# ---------------------------------------------------------------------------------------------
+# Construction
+# ---------------------------------------------------------------------------------------------
+
+
+def build_model(
+    kind: str = "hero",
+    resolution: Sequence[int] | None = (480, 640),
+    *,
+    device: str | torch.device = "cpu",
+    init: str = "random",
+    config: MVSAConfig | None = None,
+) -> MVSA:
+    """An untrained MVSA model (no network access, no CUDA needed).
+
+    Args:
+        kind: "hero" or "dot" (architecture read from ``configs/mvsa_<kind>.yaml``).
+        resolution: model input (H, W); None keeps the config's.
+        device: where parameters and buffers live.
+        init: "random" (PyTorch default initialisation), or "empty": parameters allocated but
+            not initialised (built on the meta device, then ``to_empty``), for loading weights
+            right after without a second copy in memory (use ``load_state_dict(..., assign=True)``).
+    """
+    if config is None:
+        if kind not in ("hero", "dot"):
+            raise ValueError(f"unknown MVSA kind {kind!r}: use 'hero' or 'dot'")
+        config = load_config(kind)
+    if resolution is not None:
+        config = dataclasses.replace(config, resolution=check_resolution(resolution))
+    if init == "random":
+        with torch.device(device):
+            model = MVSA(config)
+        return model.eval()
+    if init == "empty":
+        with torch.device("meta"):
+            model = MVSA(config)
+        model = model.to_empty(device=device)
+        model.reset_buffers()
+        return model.eval()
+    raise ValueError(f"init must be 'random' or 'empty', got {init!r}")
+
+
+def num_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+__all__ = [
+    "MVSA",
+    "MVSAConfig",
+    "MVSAInputs",
+    "MVSAInputError",
+    "UnsupportedResolutionError",
+    "build_model",
+    "load_config",
+]
