@@ -269,7 +269,7 @@ def poisson_from_depths(
     max_points: int = 4_000_000,
     min_cluster_fraction: float = 0.002,
     seed: int = 0,
-    threads: int = 2,
+    threads: int = 1,
     progress: Callable[[int], None] | None = None,
     log: Callable[[str], None] | None = print,
 ) -> o3d.geometry.TriangleMesh:
@@ -279,6 +279,7 @@ def poisson_from_depths(
     the end), so memory stays bounded. The octree depth defaults to the one whose cells match the
     voxel over the points' extent. Vertices whose Poisson density is below the ``density_quantile``
     quantile, or farther than ``trim_distance`` (default 2 voxels) from every input point, are removed.
+    ``threads`` is Open3D's Poisson thread count (default 1: its threads spin badly on a shared CPU).
     """
     from scipy.spatial import cKDTree
 
