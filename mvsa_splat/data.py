@@ -266,6 +266,14 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
         )
 
     def create_train_dataset(self) -> MVSADataset:
+        cameras = self.train_dataparser_outputs.cameras
+        distorted = cameras.distortion_params is not None and bool(torch.any(cameras.distortion_params != 0))
+        if distorted and self.config.require_maps:
+            # nerfstudio undistorts and crops such images itself; the maps would no longer line up
+            raise BadMVSAMapError(
+                f"{self.config.dataparser.data}: distorted cameras are not supported by mvsa-splatfacto yet; "
+                "undistort the capture to PINHOLE first (e.g. COLMAP image_undistorter), then run `mvsa_splat precompute`"
+            )
         return self._make_dataset(self.train_dataparser_outputs, self.config.require_maps)
 
     def create_eval_dataset(self) -> MVSADataset:
@@ -277,6 +285,60 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
         if cache_images_device == "cpu" and not torch.cuda.is_available():
             cache_images_device = "gpu"
         return super()._load_images(split, cache_images_device)
+
+
+def write_maps_from_ground_truth(
+    capture: Path,
+    relative_noise: float = 0.0,
+    normal_noise_deg: float = 0.0,
+    seed: int = 0,
+    output: Optional[Path] = None,
+) -> Path:
+    """Write oracle "precomputed" maps (the precompute layout) from a synthetic capture's ground
+    truth, optionally with MVSA-like errors; returns the maps folder (default CAPTURE/mvsa).
+
+    Depth is multiplied by ``1 + e`` where ``e`` has std ``relative_noise``, half of its variance
+    smooth over the image (a bilinear 8 x 6 field, like a multi-view depth's low-frequency bias) and
+    half per pixel; normals get isotropic noise of about ``normal_noise_deg`` degrees per pixel;
+    confidence is 1 where the true depth is valid. For tests and benchmarks.
+    """
+    from mvsa_splat.captures.ground_truth import atomic_save_npy, atomic_write_text, read_ground_truth
+
+    root = capture_root(Path(capture))
+    truth = read_ground_truth(root)
+    if truth is None or truth.depth_dir is None:
+        raise FileNotFoundError(f"{root}/ground_truth.json not found; only synthetic captures (`mvsa_splat synth`) have ground truth")
+    out = Path(output) if output is not None else root / "mvsa"
+    rng = np.random.default_rng(seed)
+    stems = sorted(p.stem for p in truth.depth_dir.glob("*.npy"))
+    sigma = float(relative_noise) / np.sqrt(2.0)
+    for stem in stems:
+        depth = truth.load_depth(stem)  # [H, W]
+        normals = truth.load_normals(stem)  # [H, W, 3]
+        height, width = depth.shape
+        valid = depth > 0
+        coarse = torch.from_numpy(rng.standard_normal((1, 1, 6, 8)).astype(np.float32))
+        smooth = F.interpolate(coarse, size=(height, width), mode="bilinear", align_corners=False)[0, 0].numpy()
+        noise = sigma * (smooth + rng.standard_normal((height, width)).astype(np.float32))
+        noisy_depth = np.where(valid, depth * np.clip(1.0 + noise, 0.5, 1.5), 0.0).astype(np.float32)
+        jitter = np.tan(np.deg2rad(normal_noise_deg)) * rng.standard_normal(normals.shape).astype(np.float32)
+        noisy_normals = normals + jitter * valid[..., None]
+        noisy_normals /= np.maximum(np.linalg.norm(noisy_normals, axis=-1, keepdims=True), 1e-12)
+        noisy_normals = np.where(valid[..., None], noisy_normals, 0.0).astype(np.float32)
+        atomic_save_npy(out / "depth" / f"{stem}.npy", noisy_depth)
+        atomic_save_npy(out / "normal" / f"{stem}.npy", noisy_normals)
+        atomic_save_npy(out / "confidence" / f"{stem}.npy", valid.astype(np.float32))
+    index = {
+        "model": "ground_truth",
+        "relative_noise": relative_noise,
+        "normal_noise_deg": normal_noise_deg,
+        "seed": seed,
+        "frames": stems,
+        "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
+        "normal_frame": "OpenCV camera frame, unit, facing the camera (n . p <= 0), 0 = invalid",
+    }
+    atomic_write_text(out / "mvsa_index.json", json.dumps(index, indent=2))
+    return out
 
 
 def batch_maps(batch: Dict, device: Union[torch.device, str]) -> Optional[Dict[str, torch.Tensor]]:
