@@ -1,0 +1,54 @@
+"""Captures: read nerfstudio / COLMAP captures into one plain-data `Capture`, render synthetic ones.
+
+Conventions: world_T_cam is camera-to-world in the OpenCV camera frame (x right, y down, z forward);
+K is at the image resolution with pixel centres at +0.5 (COLMAP/nerfstudio); depth is z along the
+optical axis in capture units; normals are OpenCV-camera-frame unit vectors facing the camera.
+Heavy dependencies (nerfstudio, open3d) are imported only by the functions that need them.
+"""
+
+from __future__ import annotations
+
+from .capture import (
+    CAMERA_MODELS,
+    Capture,
+    CaptureError,
+    CaptureFileNotFoundError,
+    Frame,
+    GroundTruth,
+    opencv_to_opengl_c2w,
+    opengl_to_opencv_c2w,
+)
+from .colmap_reader import read_colmap, write_colmap_capture
+from .load import load_capture
+from .middlebury import middlebury_motorcycle
+from .nerfstudio_reader import read_nerfstudio, write_nerfstudio_capture
+from .undistort import undistort_frame, undistorted_frame, undistorted_K
+
+
+def synthesize_capture(*args, **kwargs):
+    """Render a synthetic capture with ground truth (see `mvsa_splat.captures.synth.synthesize_capture`)."""
+    from .synth import synthesize_capture as _synthesize
+
+    return _synthesize(*args, **kwargs)
+
+
+__all__ = [
+    "CAMERA_MODELS",
+    "Capture",
+    "CaptureError",
+    "CaptureFileNotFoundError",
+    "Frame",
+    "GroundTruth",
+    "load_capture",
+    "middlebury_motorcycle",
+    "opencv_to_opengl_c2w",
+    "opengl_to_opencv_c2w",
+    "read_colmap",
+    "read_nerfstudio",
+    "synthesize_capture",
+    "undistort_frame",
+    "undistorted_K",
+    "undistorted_frame",
+    "write_colmap_capture",
+    "write_nerfstudio_capture",
+]
