@@ -148,6 +148,12 @@ def raycasting_scene(mesh: o3d.geometry.TriangleMesh) -> o3d.t.geometry.Raycasti
 # --------------------------------------------------------------------------------------- metrics
 
 
+def kd_tree(points: np.ndarray) -> cKDTree:
+    # sliding-midpoint splits: ~10x faster than the balanced default for queries far from the
+    # data (reference regions a prediction misses entirely)
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
 def compute_metrics(
     pred: SurfaceSamples, ref: SurfaceSamples, threshold: float, ref_tree: cKDTree | None = None
 ) -> tuple[MeshMetrics, np.ndarray, np.ndarray]:
@@ -156,9 +162,9 @@ def compute_metrics(
     Returns (metrics, d_pred [Np], d_ref [Nr])."""
     if len(pred.points) == 0 or len(ref.points) == 0:
         raise CullingError("nothing to compare: a sample set is empty")
-    ref_tree = cKDTree(ref.points) if ref_tree is None else ref_tree
+    ref_tree = kd_tree(ref.points) if ref_tree is None else ref_tree
     d_pred, nn_in_ref = ref_tree.query(pred.points, k=1)
-    d_ref, nn_in_pred = cKDTree(pred.points).query(ref.points, k=1)
+    d_ref, nn_in_pred = kd_tree(pred.points).query(ref.points, k=1)
     precision = float(np.mean(d_pred < threshold))
     recall = float(np.mean(d_ref < threshold))
     cos_pred = np.abs(np.einsum("ij,ij->i", pred.normals, ref.normals[nn_in_ref]))
@@ -340,7 +346,7 @@ def compare_meshes(config: CompareConfig, log=print) -> tuple[list[MeshCompariso
             raise CullingError(f"{config.reference}: no reference sample is seen by the cameras of {config.cull_to_views}")
         ref_samples = SurfaceSamples(ref_samples.points[keep], ref_samples.normals[keep])
         log(f"culling: {keep.mean():.1%} of the reference samples are seen by {len(views)} cameras")
-    ref_tree = cKDTree(ref_samples.points)
+    ref_tree = kd_tree(ref_samples.points)
     results, per_mesh = [], {}
     for label, path, mesh in zip(labels, config.meshes, meshes):
         start = time.perf_counter()

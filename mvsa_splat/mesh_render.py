@@ -10,7 +10,8 @@ hit is the barycentric interpolation of the hit triangle's vertex colours (Open3
 (``ambient + (1 - ambient) * |cos|`` between the ray and the face normal). With
 ``cull_backfaces`` a hit whose face normal points away from the camera is skipped and the ray is
 continued behind it, so that an indoor scene seen from outside shows its inside through the
-walls' backs (TSDF meshes face the cameras that saw them).
+walls' backs (TSDF meshes face the cameras that saw them); when nothing front-facing lies behind,
+the first back face is shown after all (so an open surface or a flipped noisy triangle is not a hole).
 """
 
 from __future__ import annotations
@@ -142,6 +143,19 @@ def render_mesh(
     origins, dirs = pixel_rays(view)
     pending = np.arange(len(dirs))  # rays still looking for a front-facing hit
     t_start = np.zeros(len(dirs))
+    fallback = np.full(len(dirs), False)  # first back-face hit, shown when nothing lies behind it
+    fallback_colour = np.zeros((len(dirs), 3))
+
+    def colour_of(rays_idx, t_total, face, uv, cos):
+        if hit_color_fn is not None:
+            colour = np.asarray(hit_color_fn(origins[rays_idx] + t_total[:, None] * dirs[rays_idx]), dtype=np.float64)
+        else:
+            weights = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)  # [n, 3]
+            colour = np.einsum("nk,nkc->nc", weights, colors[triangles[face]])
+        if shading:
+            colour = colour * (ambient + (1.0 - ambient) * np.abs(cos))[:, None]
+        return colour
+
     for _ in range(max_layers if cull_backfaces else 1):
         starts = origins[pending] + t_start[pending, None] * dirs[pending]
         rays = np.concatenate([starts, dirs[pending]], axis=1).astype(np.float32)
@@ -154,22 +168,20 @@ def render_mesh(
         cos = np.einsum("ij,ij->i", normal, dirs[pending]) / np.linalg.norm(dirs[pending], axis=1)
         front = hit & (cos <= 0.0) if cull_backfaces else hit
         done = pending[front]
-        f, w = face[front], uv[front]
-        if hit_color_fn is not None:
-            t_total = t_start[done] + t_hit[front]
-            colour = np.asarray(hit_color_fn(origins[done] + t_total[:, None] * dirs[done]), dtype=np.float64)
-        else:
-            weights = np.stack([1.0 - w[:, 0] - w[:, 1], w[:, 0], w[:, 1]], axis=1)  # [n, 3]
-            colour = np.einsum("nk,nkc->nc", weights, colors[triangles[f]])
-        if shading:
-            colour = colour * (ambient + (1.0 - ambient) * np.abs(cos[front]))[:, None]
-        image[done] = colour
+        image[done] = colour_of(done, t_start[done] + t_hit[front], face[front], uv[front], cos[front])
+        fallback[done] = False
         behind = hit & ~front  # back faces: continue just past them
+        first = behind & ~fallback[pending]
+        if first.any():
+            idx = pending[first]
+            fallback_colour[idx] = colour_of(idx, t_start[idx] + t_hit[first], face[first], uv[first], cos[first])
+            fallback[idx] = True
         nudge = 1e-4 * np.maximum(t_hit[behind] + t_start[pending[behind]], 1e-6)
         t_start[pending[behind]] += t_hit[behind] + nudge
         pending = pending[behind]
         if len(pending) == 0:
             break
+    image[fallback] = fallback_colour[fallback]
     return _to_uint8(image, view)
 
 
