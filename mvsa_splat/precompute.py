@@ -87,6 +87,8 @@ class PrecomputeConfig:
     """... and the round trip lands within this many pixels (of the model resolution)."""
     sky_threshold: float = 0.5
     """Pixels with sky probability above this are invalid (depth 0); 1 keeps everything."""
+    normal_smoothing: float = 3.0
+    """Spatial sigma (model pixels) of the edge-preserving filter applied to depth before normals; 0 = none."""
     normal_dtype: Literal["float16", "float32"] = "float16"
     """Storage type of normal/<stem>.npy."""
     cache_mb: int = 2048
@@ -201,7 +203,8 @@ CONVENTIONS = {
          "the undistorted K, and the maps refer to the undistorted image",
     "depth": "float32 [H, W], z along the optical axis, in capture units (the poses' units), 0 = invalid",
     "normal": "[H, W, 3] unit vectors in the OpenCV camera frame, facing the camera (n . viewdir <= 0), "
-              "0 where depth is invalid",
+              "0 where depth is invalid; from the model-resolution depth (bilateral-filtered in log depth, "
+              "settings.normal_smoothing) by mvsa.geometry.normals_from_depth, upsampled bilinearly",
     "confidence": "float32 [H, W] in [0, 1]: agreeing / considered source views (0 where invalid or unchecked)",
     "preview": "JPEG: image | depth (inverse, turbo) | normals ((1 - n) / 2 as RGB) | confidence (viridis)",
 }
@@ -211,9 +214,14 @@ CONVENTIONS = {
 # the run
 
 
-def run_precompute(config: PrecomputeConfig) -> PrecomputeSummary:
-    from mvsa.frames import select_sources
-    from mvsa_splat.captures import load_capture
+def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None = None) -> PrecomputeSummary:
+    """Run both phases (see the module docstring); ``model``/``model_info``: an already built
+    estimator and the description of its weights instead of ``--checkpoint`` (benchmarks)."""
+    from mvsa.frames import select_sources, typical_baseline
+    try:
+        from mvsa_splat.captures import load_capture
+    except ImportError:  # the package without its re-exports
+        from mvsa_splat.captures.load import load_capture
     from mvsa_splat.precompute_model import build_estimator
 
     if config.num_threads:
@@ -240,9 +248,11 @@ def run_precompute(config: PrecomputeConfig) -> PrecomputeSummary:
                                          config.max_pixels, config.keep_aspect)
         cache = FeatureCache(config.cache_mb * 2**20)
         estimator = build_estimator(config.model, config.checkpoint, resolution_hw, device,
-                                    config.precision, config.sky_threshold, cache)
-        poses_t = torch.from_numpy(poses)
-        sources = {i: [int(s) for s in select_sources(poses_t, i, num_sources=config.num_sources)]
+                                    config.precision, config.sky_threshold, cache, model, model_info)
+        baseline = typical_baseline(poses)
+        scale = baseline / 0.05 if baseline > 0 else 1.0  # select_sources' own scale-free mapping, once
+        sources = {i: [int(s) for s in select_sources(poses, i, num_sources=config.num_sources,
+                                                      mode="scale_free", translation_scale=scale)]
                    for i in selected}
         settings = {
             "pipeline": PIPELINE_VERSION,
@@ -257,6 +267,7 @@ def run_precompute(config: PrecomputeConfig) -> PrecomputeSummary:
             "confidence_rel_depth": config.confidence_rel_depth,
             "confidence_reproj_px": config.confidence_reproj_px,
             "normal_dtype": config.normal_dtype,
+            "normal_smoothing": config.normal_smoothing,
             "capture": capture_fingerprint(poses, [np.asarray(f.K) for f in frames], stems),
         }
         digest = settings_hash(settings)

@@ -179,10 +179,12 @@ class Estimator:
         return contextlib.nullcontext()
 
     def _matching(self, index: int, image: torch.Tensor) -> torch.Tensor:
+        """Matching features of one frame, as ``predict`` would compute them, cached per frame."""
+
         def compute():
             with self._autocast():
-                feats = self.model.matching_features(image[None].to(self.device))  # [1, C, h/4, w/4]
-            return feats[0].float()
+                normalised = self.model.preprocess_images(image[None].to(self.device))  # [1, 3, h, w]
+                return self.model.matching_features(normalised)[0]  # [C, h/4, w/4]
 
         return self.cache.get_or_compute(("matching", index), compute)
 
@@ -208,7 +210,9 @@ class Estimator:
                  for srcs, imgs in zip(sources, src_imgs)]).to(dev)
         ref_pose = torch.from_numpy(poses[refs]).float().to(dev)  # [B, 4, 4]
         src_pose = torch.from_numpy(np.stack([poses[s] for s in sources])).float().to(dev)  # [B, M, 4, 4]
-        with self._autocast():
+        if self.uses_features:  # MVSA: its own autocast for the networks, geometry in fp32
+            kwargs["precision"] = self.precision
+        with torch.inference_mode():
             pred = self.model.predict(
                 torch.stack(ref_imgs).to(dev),
                 torch.stack(src_imgs).to(dev),
@@ -234,9 +238,16 @@ class Estimator:
 
 
 def build_estimator(model_name: str, checkpoint: Path | None, resolution_hw, device: str, precision: str,
-                    sky_threshold: float, cache: FeatureCache) -> Estimator:
-    """Load MVSA from a checkpoint (or build the plane sweep) on ``device`` at ``resolution_hw``."""
-    if model_name == "planesweep":
+                    sky_threshold: float, cache: FeatureCache, model=None, model_info: dict | None = None
+                    ) -> Estimator:
+    """Load MVSA from a checkpoint (or build the plane sweep) on ``device`` at ``resolution_hw``.
+
+    ``model`` (with ``model_info`` = {"name", "sha256"} describing its weights) skips loading:
+    the benchmark passes models filled with synthetic weights this way.
+    """
+    if model is not None:
+        kind, info = getattr(model, "kind", "mvsa"), dict(model_info or {"name": "in-memory", "sha256": None})
+    elif model_name == "planesweep":
         from mvsa.planesweep import PlaneSweep, PlaneSweepConfig
 
         # match on the chosen model resolution itself (the sweep's own default would shrink it)

@@ -13,7 +13,7 @@ import torch
 
 from mvsa_splat import precompute_io as pio
 from mvsa_splat.confidence import ConsistencyThresholds, consistency_confidence
-from mvsa_splat.precompute_model import FrameLoader, read_frame_image, upsample_depth
+from mvsa_splat.precompute_model import FrameLoader, read_frame_image, scale_K, upsample_depth
 
 
 def progress_bar(enabled: bool):
@@ -41,12 +41,33 @@ def make_batches(todo: list[int], sources: dict[int, list[int]], batch_size: int
     return batches
 
 
-def camera_normals(depth: torch.Tensor, K: np.ndarray) -> torch.Tensor:
-    """Unit normals [H, W, 3] (OpenCV camera frame, facing the camera, 0 where depth is invalid)."""
+def camera_normals(depth: torch.Tensor, K: np.ndarray, smoothing_px: float, out_hw: tuple[int, int]) -> torch.Tensor:
+    """Unit normals [H, W, 3] at ``out_hw`` from a model-resolution depth [h, w] and its K.
+
+    ``mvsa.geometry.normals_from_depth`` (OpenCV camera frame, facing the camera) on the depth
+    after an edge-preserving bilateral filter in log depth (spatial sigma ``smoothing_px`` model
+    pixels, range sigma 5 %: plane-sweep depth steps between planes would otherwise dominate the
+    normals), then bilinear upsampling and renormalisation. 0 where the upsampled depth is invalid.
+    """
+    import cv2
+    import torch.nn.functional as F
+
     from mvsa.geometry import normals_from_depth
 
-    K_t = torch.from_numpy(np.asarray(K, dtype=np.float64)).to(depth.dtype)
-    return normals_from_depth(depth, K_t).permute(1, 2, 0).contiguous()
+    depth_np = depth.float().numpy()
+    valid = depth_np > 0
+    if smoothing_px > 0 and valid.any():
+        log_depth = np.where(valid, np.log(np.where(valid, depth_np, 1.0)), -50.0).astype(np.float32)
+        diameter = 2 * int(round(smoothing_px)) + 1
+        log_depth = cv2.bilateralFilter(log_depth, diameter, 0.05, float(smoothing_px))
+        depth_np = np.where(valid, np.exp(log_depth), 0.0).astype(np.float32)
+    K_t = torch.from_numpy(np.asarray(K, dtype=np.float32))
+    normals = normals_from_depth(torch.from_numpy(depth_np), K_t)  # [3, h, w]
+    if tuple(normals.shape[-2:]) != tuple(out_hw):
+        normals = F.interpolate(normals[None], size=out_hw, mode="bilinear", align_corners=False)[0]
+    norm = torch.linalg.norm(normals, dim=0, keepdim=True)
+    normals = torch.where(norm > 0.5, normals / norm.clamp_min(1e-12), torch.zeros_like(normals))
+    return normals.permute(1, 2, 0).contiguous()
 
 
 def _frame_record(ctx, index: int) -> dict:
@@ -103,7 +124,10 @@ def _write_depth(ctx, index: int, prediction, loader: FrameLoader, predict_s: fl
     K = loader.full_K[index]
     width, height = loader.full_wh[index]
     depth = upsample_depth(prediction.depth.float(), (height, width))  # [H, W]
-    normals = camera_normals(depth, K)  # [H, W, 3]
+    model_h, model_w = prediction.depth.shape
+    model_K = scale_K(K, (width, height), (model_w, model_h))
+    normals = camera_normals(prediction.depth, model_K, ctx.config.normal_smoothing, (height, width))
+    normals = torch.where(depth[..., None] > 0, normals, torch.zeros_like(normals))  # [H, W, 3]
     normal_dtype = np.float16 if ctx.config.normal_dtype == "float16" else np.float32
     pio.atomic_save_npy(pio.map_path(ctx.output, "depth", stem), depth.numpy().astype(np.float32))
     pio.atomic_save_npy(pio.map_path(ctx.output, "normal", stem), normals.numpy().astype(normal_dtype))
