@@ -285,6 +285,13 @@ class PlaneSweep:
         src_images = _as_float_images(src_images.cpu(), "src_images")
         K, src_K, ref_pose, src_pose = (x.cpu() for x in (K, src_K, ref_pose, src_pose))
 
+        centres = src_pose[..., :3, 3] - ref_pose[:, None, :3, 3]  # [B, M, 3]
+        scale = 1.0 + ref_pose[:, None, :3, 3].norm(dim=-1)
+        if (centres.norm(dim=-1) <= 1e-9 * scale).all(dim=1).any():
+            raise PlaneSweepInputError(
+                "every source camera sits at the reference camera centre: a plane sweep needs "
+                "distinct camera centres (a baseline)"
+            )
         # pass-1 range: the caller's, or the official pose heuristic at the input resolution
         if depth_range is None:
             min_d, max_d = heuristic_depth_range(
