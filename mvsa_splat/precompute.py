@@ -383,6 +383,19 @@ class RunContext:
                 path.unlink(missing_ok=True)
 
 
+def _input_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean bad input (their message says what and how to fix it): no traceback."""
+    from mvsa.checkpoint import CheckpointError
+    from mvsa.frames import SourceSelectionError
+    from mvsa.model import MVSAInputError
+    from mvsa.planesweep import PlaneSweepInputError
+    from mvsa_splat.captures import CaptureError
+    from mvsa_splat.precompute_model import FrameImageError
+
+    return (SettingsChangedError, SelectionError, pio.IndexFileError, CheckpointError, SourceSelectionError,
+            MVSAInputError, PlaneSweepInputError, CaptureError, FrameImageError)
+
+
 def main(argv: list[str] | None = None, prog: str = "mvsa_splat precompute") -> PrecomputeSummary | None:
     config = tyro.cli(PrecomputeConfig, args=argv, prog=prog)
     try:
@@ -392,7 +405,7 @@ def main(argv: list[str] | None = None, prog: str = "mvsa_splat precompute") -> 
     except MissingCheckpointError as err:
         print(err)
         raise SystemExit(2)
-    except (SettingsChangedError, SelectionError) as err:
+    except _input_errors() as err:
         print(f"mvsa_splat precompute: {err}")
         raise SystemExit(2)
     if dist_utils.rank_from_env().is_main:

@@ -258,7 +258,7 @@ def build_estimator(model_name: str, checkpoint: Path | None, resolution_hw, dev
 
         path = resolve_checkpoint(checkpoint)
         info = {"name": path.name, "path": str(path), "sha256": file_sha256(path)}
-        model = load_model(path, device=device)
+        model = load_model(path, device=device, resolution=tuple(resolution_hw))
         kind = getattr(model, "kind", "mvsa")
     if hasattr(model, "resolution"):
         model.resolution = tuple(resolution_hw)

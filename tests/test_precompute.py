@@ -153,3 +153,216 @@ def test_atomic_writes_leave_no_temporaries(tmp_path):
     stale = tmp_path / "depth" / f".b.npy{pio.TMP_MARK}123"
     stale.write_bytes(b"partial")
     assert pio.remove_stale_temporaries(tmp_path) == 1 and not stale.exists()
+
+
+# ---------------------------------------------------------------------------------------------
+# end to end on synthetic captures (plane sweep: no weights)
+
+ROOM = dict(scene="room", views=40, width=160, height=120, seed=0)
+FAST = ["--model", "planesweep", "--resolution", "160x120", "--num-sources", "4", "--num-threads", "1",
+        "--no-progress"]
+SUBSET = ["--frames", "0:10"]  # the sources come from all 40 views
+
+
+def _synth(root: Path, **overrides) -> Path:
+    from mvsa_splat.captures import synthesize_capture
+
+    kwargs = dict(ROOM, **overrides)
+    synthesize_capture(root, colmap=False, nthreads=1, **kwargs)
+    return root
+
+
+def _precompute(*args: str):
+    from mvsa_splat.precompute import main
+
+    return main([str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory) -> Path:
+    return _synth(tmp_path_factory.mktemp("room") / "capture")
+
+
+@pytest.fixture(scope="module")
+def room_run(room):
+    """Frames 0..3 first, then 0..9: the second run must resume."""
+    first = _precompute("--data", room, *FAST, "--frames", "0:4")
+    second = _precompute("--data", room, *FAST, *SUBSET)
+    return room / "mvsa", first, second
+
+
+def _maps(output: Path, stem: str) -> dict[str, np.ndarray]:
+    return {kind: np.load(pio.map_path(output, kind, stem)) for kind in ("depth", "normal", "confidence")}
+
+
+def test_planesweep_room_depth_normals_confidence(room, room_run):
+    output, _, _ = room_run
+    index = json.loads((output / pio.INDEX_NAME).read_text())
+    stems = list(index["frames"])
+    assert len(stems) == 10 and all(e["status"] == "done" for e in index["frames"].values())
+    gt_depth = room / "ground_truth" / "depth"
+    gt_normals = room / "ground_truth" / "normals"
+    conf_err, unconf_err, angles = [], [], []
+    for stem in stems:
+        maps = _maps(output, stem)
+        depth, normal, confidence = maps["depth"], maps["normal"], maps["confidence"]
+        assert depth.shape == (120, 160) and depth.dtype == np.float32
+        assert normal.shape == (120, 160, 3) and normal.dtype == np.float16
+        assert confidence.shape == (120, 160) and confidence.dtype == np.float32
+        assert confidence.min() >= 0 and confidence.max() <= 1
+        assert (confidence[depth == 0] == 0).all()
+        true_depth = np.load(gt_depth / f"{stem}.npy")
+        true_normal = np.load(gt_normals / f"{stem}.npy").astype(np.float32)
+        valid = (depth > 0) & (true_depth > 0)
+        rel = np.abs(depth - true_depth) / np.where(true_depth > 0, true_depth, 1)
+        confident = valid & (confidence >= 0.5)
+        conf_err.append(rel[confident])
+        unconf_err.append(rel[valid & (confidence < 0.5)])
+        n = normal.astype(np.float32)
+        ok = confident & (np.linalg.norm(true_normal, axis=-1) > 0.5) & (np.linalg.norm(n, axis=-1) > 0.5)
+        angles.append(np.degrees(np.arccos(np.clip((n * true_normal).sum(-1)[ok], -1, 1))))
+        # facing the camera: n . ray <= 0
+        K = np.array(index["frames"][stem]["K"])
+        v, u = np.mgrid[:120, :160] + 0.5
+        rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
+        assert ((n * rays).sum(-1)[np.linalg.norm(n, axis=-1) > 0.5] <= 1e-3).all()
+    conf_err, unconf_err, angles = (np.concatenate(a) for a in (conf_err, unconf_err, angles))
+    assert conf_err.size > 0.3 * 10 * 120 * 160  # a useful share of the pixels is confident
+    assert np.median(conf_err) <= 0.05
+    assert np.median(angles) <= 15.0
+    assert np.median(conf_err) < np.median(unconf_err)
+
+
+def test_index_records_settings_sources_ranges_and_conventions(room, room_run):
+    output, _, _ = room_run
+    index = json.loads((output / pio.INDEX_NAME).read_text())
+    assert index["model"]["kind"] == "planesweep" and index["model"]["checkpoint"] is None
+    assert index["resolution"]["model_hw"] == [96, 128] and index["resolution"]["keep_aspect"] is True
+    assert "OpenCV" in index["conventions"]["camera_frame"] and "facing the camera" in index["conventions"]["normal"]
+    assert "capture units" in index["units"] and index["settings_hash"]
+    assert index["run"]["finished"] is True
+    entry = index["frames"]["frame_00005"]
+    assert len(entry["sources"]) == 4 and "frame_00005" not in entry["sources"]
+    assert len(entry["depth_ranges"]) == 2  # heuristic pass + one refinement
+    (lo1, hi1), (lo2, hi2) = entry["depth_ranges"]
+    assert lo1 <= lo2 < hi2 <= hi1
+    from mvsa_splat.captures import load_capture
+
+    np.testing.assert_allclose(entry["K"], load_capture(room).frames[5].K)  # pinhole: the capture's own K
+    assert entry["undistorted"] is False
+    assert {"predict_s", "confidence_s"} <= set(entry["timings"])
+    assert not (output / pio.SHARD_DIR).exists() or not list((output / pio.SHARD_DIR).glob("*.json"))
+    import cv2
+
+    preview = cv2.imread(str(pio.map_path(output, "preview", "frame_00005")))
+    assert preview.shape[0] == 120 and preview.shape[1] == 4 * 160  # four panels, at most 256 wide each
+
+
+def test_resume_skips_finished_frames(room, room_run):
+    output, first, second = room_run
+    assert (first.depth_computed, first.depth_skipped) == (4, 0)
+    assert (second.depth_computed, second.depth_skipped) == (6, 4)
+    # frames whose sources were not all computed the first time get their confidence redone
+    assert second.confidence_computed + second.confidence_skipped == 10 and second.confidence_skipped >= 1
+    before = {p: p.stat().st_mtime_ns for p in output.rglob("*.npy")}
+    third = _precompute("--data", room, *FAST, *SUBSET)
+    assert (third.depth_computed, third.depth_skipped) == (0, 10)
+    assert (third.confidence_computed, third.confidence_skipped) == (0, 10)
+    assert {p: p.stat().st_mtime_ns for p in output.rglob("*.npy")} == before
+
+
+def test_changed_setting_is_refused(room, room_run, capsys):
+    output, _, _ = room_run
+    before = (output / pio.INDEX_NAME).read_text()
+    with pytest.raises(SystemExit) as exit_info:
+        _precompute("--data", room, *FAST, *SUBSET, "--confidence-rel-depth", "0.05")
+    assert exit_info.value.code == 2
+    message = capsys.readouterr().out
+    assert "confidence_rel_depth: 0.03 -> 0.05" in message and "--overwrite" in message
+    assert (output / pio.INDEX_NAME).read_text() == before
+
+
+def test_missing_checkpoint_says_where_to_get_it(room, capsys, monkeypatch):
+    monkeypatch.delenv("MVSA_CHECKPOINT", raising=False)
+    with pytest.raises(SystemExit) as exit_info:
+        _precompute("--data", room, "--output", room / "unused")
+    assert exit_info.value.code == 2
+    message = capsys.readouterr().out
+    for needle in ("mvsanywhere_hero.ckpt", "mvsanywhere_dot.ckpt", "nianticlabs/mvsanywhere", "--checkpoint",
+                   "MVSA_CHECKPOINT", "--model planesweep"):
+        assert needle in message
+    monkeypatch.setenv("MVSA_CHECKPOINT", str(room / "nope.ckpt"))
+    with pytest.raises(SystemExit):
+        _precompute("--data", room, "--output", room / "unused")
+    assert "nope.ckpt does not exist" in capsys.readouterr().out
+
+
+def test_scaled_poses_scale_depths(room, room_run, tmp_path):
+    output, _, _ = room_run
+    scaled = _synth(tmp_path / "scaled", scale=37.0)
+    _precompute("--data", scaled, *FAST, *SUBSET)
+    index = json.loads((output / pio.INDEX_NAME).read_text())
+    index37 = json.loads((scaled / "mvsa" / pio.INDEX_NAME).read_text())
+    for stem, entry in index["frames"].items():
+        assert index37["frames"][stem]["sources"] == entry["sources"]  # scale-free selection
+        depth = np.load(pio.map_path(output, "depth", stem))
+        depth37 = np.load(pio.map_path(scaled / "mvsa", "depth", stem))
+        both = (depth > 0) & (depth37 > 0)
+        ratio = depth37[both] / depth[both] / 37.0
+        assert abs(np.median(ratio) - 1) < 0.01
+        assert (np.abs(ratio - 1) < 0.01).mean() > 0.95
+        conf = np.load(pio.map_path(output, "confidence", stem))
+        conf37 = np.load(pio.map_path(scaled / "mvsa", "confidence", stem))
+        assert (conf == conf37).mean() > 0.95
+
+
+def _run_cli(args: list[str], **kwargs) -> subprocess.Popen:
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, **kwargs)
+
+
+def test_two_process_torchrun_matches_one_process(room, room_run, tmp_path):
+    output, _, _ = room_run
+    out2 = tmp_path / "two"
+    proc = _run_cli(["-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvsa_splat",
+                     "precompute", "--data", str(room), "--output", str(out2), *FAST, *SUBSET])
+    log, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, log[-3000:]
+    index = json.loads((out2 / pio.INDEX_NAME).read_text())
+    one = json.loads((output / pio.INDEX_NAME).read_text())
+    assert index["run"]["world_size"] == 2 and index["run"]["finished"] is True
+    assert {e["rank"] for e in index["frames"].values()} == {0, 1}
+    assert not list((out2 / pio.SHARD_DIR).glob("*.json"))
+    for stem, entry in one["frames"].items():
+        assert index["frames"][stem]["sources"] == entry["sources"]
+        assert index["frames"][stem]["confidence_sources"] == entry["confidence_sources"]
+        for kind, maps in _maps(output, stem).items():
+            other = np.load(pio.map_path(out2, kind, stem))
+            np.testing.assert_allclose(other.astype(np.float32), maps.astype(np.float32), rtol=1e-4, atol=1e-3)
+
+
+def test_killed_run_leaves_no_partial_file_and_resumes(room, tmp_path):
+    output = tmp_path / "killed"
+    proc = _run_cli(["-m", "mvsa_splat", "precompute", "--data", str(room), "--output", str(output), *FAST,
+                     "--frames", "0:5"])
+    first_depth = pio.map_path(output, "depth", "frame_00000")
+    deadline = time.time() + 300
+    while not first_depth.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)  # into the next frame
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=60)
+    assert first_depth.exists()
+    finished = 0
+    for kind in ("depth", "normal"):
+        for path in (output / kind).glob("*.npy"):
+            array = np.load(path)  # every final name holds a complete file
+            assert array.shape[:2] == (120, 160)
+            finished += kind == "depth"
+    assert 1 <= finished < 5
+    summary = _precompute("--data", room, "--output", output, *FAST, "--frames", "0:5")
+    assert summary.depth_skipped >= 1 and summary.depth_computed + summary.depth_skipped == 5
+    assert not [p for p in output.rglob("*") if pio.TMP_MARK in p.name]
+    index = json.loads((output / pio.INDEX_NAME).read_text())
+    assert len(index["frames"]) == 5 and all(e["status"] == "done" for e in index["frames"].values())
