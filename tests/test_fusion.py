@@ -168,3 +168,40 @@ def test_write_mesh_atomically_with_sidecar(tmp_path):
     assert len(o3d.io.read_triangle_mesh(str(path)).triangles) == 12
     assert json.loads((tmp_path / "sub" / "mesh.ply.json").read_text())["voxel_size"] == 0.04
     assert sorted(p.name for p in (tmp_path / "sub").iterdir()) == ["mesh.ply", "mesh.ply.json"]
+
+
+def half_resolution(depth: np.ndarray) -> np.ndarray:
+    """2x2 blocks -> the depth at the block centre (the half-resolution pixel centre): inverse depth is
+    affine in the pixel coordinates on a plane, so the harmonic mean is exact; blocks across an edge -> 0."""
+    h, w = depth.shape[0] // 2 * 2, depth.shape[1] // 2 * 2
+    blocks = depth[:h, :w].reshape(h // 2, 2, w // 2, 2).transpose(0, 2, 1, 3).reshape(h // 2, w // 2, 4)
+    flat = (blocks.min(axis=2) > 0) & (blocks.max(axis=2) < 1.1 * blocks.min(axis=2))
+    harmonic = 1.0 / np.mean(1.0 / np.maximum(blocks, 1e-6), axis=2)
+    return np.where(flat, harmonic, 0.0).astype(np.float32)
+
+
+def test_precomputed_depths_of_a_synthetic_capture_through_compare(tmp_path):
+    """Half-resolution 'precomputed' true depths of a `synth` capture -> TSDF -> `compare --cull-to-views`."""
+    from mvsa_splat.captures import load_capture, synthesize_capture
+
+    root = tmp_path / "room"
+    synthesize_capture(root, scene="room", views=10, width=96, height=72, seed=0, points=200)
+    capture = load_capture(root)
+    (root / "mvsa" / "depth").mkdir(parents=True)
+    for frame in capture.frames:
+        np.save(root / "mvsa" / "depth" / f"{frame.stem}.npy", half_resolution(capture.ground_truth.load_depth(frame.stem)))
+    views = list(fusion.iter_precomputed_views(capture))
+    assert len(views) == 10 and views[0].depth.shape == (36, 48) and views[0].image.shape == (72, 96, 3)
+    assert views[0].K[0, 2] == pytest.approx(capture.frames[0].K[0, 2] / 2)
+    voxel = 0.04 / capture.metres_per_unit  # the paper's 4 cm
+    # the paper's 4 cm voxels; its 3.5 m max depth would leave this 6 x 5 m room's far walls out
+    fused = fusion.fuse_depths_tsdf(views, metres_per_unit=capture.metres_per_unit, max_depth=10.0, log=None)
+    assert np.asarray(fused.vertex_colors).std() > 0.02  # coloured from the images
+    mesh_path = fusion.write_mesh(fused, tmp_path / "fused.ply")
+    report = tmp_path / "report"
+    compare.main(["--reference", str(capture.ground_truth.mesh_path), "--meshes", str(mesh_path), "--samples", str(SAMPLES),
+                  "--threshold", str(2 * voxel), "--cull-to-views", str(root), "--render-size", "64", "48", "--report", str(report)])
+    metrics = json.loads((report / "metrics.json").read_text())["fused"]
+    assert metrics["fscore"] > 0.9
+    settings = json.loads((report / "settings.json").read_text())
+    assert 0 < settings["reference_samples_compared"] < SAMPLES
