@@ -257,13 +257,17 @@ def visible_mask(
 
 
 def views_from_capture(path: str | Path) -> list[PinholeView]:
-    """The cameras of a capture (any layout ``mvsa_splat.captures.load_capture`` reads)."""
-    from mvsa_splat.captures import load_capture
+    """The cameras of a capture (any layout ``mvsa_splat.captures.load_capture`` reads); distorted
+    cameras are replaced by the pinhole camera of their undistorted images."""
+    from mvsa_splat.captures import load_capture, undistorted_K
 
-    capture = load_capture(Path(path))
+    capture = load_capture(Path(path), check_images=False)
     return [
         PinholeView(
-            np.asarray(f.K, dtype=np.float64), np.asarray(f.world_T_cam, dtype=np.float64), int(f.width), int(f.height)
+            np.asarray(undistorted_K(f) if f.is_distorted else f.K, dtype=np.float64),
+            np.asarray(f.world_T_cam, dtype=np.float64),
+            int(f.width),
+            int(f.height),
         )
         for f in capture.frames
     ]
