@@ -366,3 +366,59 @@ def test_killed_run_leaves_no_partial_file_and_resumes(room, tmp_path):
     assert not [p for p in output.rglob("*") if pio.TMP_MARK in p.name]
     index = json.loads((output / pio.INDEX_NAME).read_text())
     assert len(index["frames"]) == 5 and all(e["status"] == "done" for e in index["frames"].values())
+
+
+# ---------------------------------------------------------------------------------------------
+# the real network with the parity recipe's synthetic weights
+
+
+def _parity_fill_module():
+    path = SHARED / "parity" / "fill_weights.py"
+    assert path.is_file(), f"{path} is missing: ../shared/ must sit beside the repository"
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("mvsa_parity_fill_weights", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_hero_with_parity_weights_end_to_end(tmp_path):
+    import mvsa
+    from mvsa.checkpoint import save_model
+    from mvsa_splat.precompute_model import file_sha256
+
+    tiny = _synth(tmp_path / "tiny", views=3, width=128, height=96)
+    fill = _parity_fill_module()
+    model = mvsa.build_model("hero", (96, 128), init="empty")
+    state = model.state_dict()
+    state.update(fill.fill_state_dict(fill.read_manifest(SHARED / "parity" / "hero_state_dict.tsv")))
+    model.load_state_dict(state, strict=True)
+    checkpoint = save_model(model, tmp_path / "hero_parity.ckpt")
+    del model, state
+    try:
+        summary = _precompute("--data", tiny, "--checkpoint", checkpoint, "--resolution", "128x96",
+                              "--num-sources", "2", "--num-threads", "1", "--no-progress")
+        assert (summary.depth_computed, summary.confidence_computed) == (3, 3)
+        output = tiny / "mvsa"
+        index = json.loads((output / pio.INDEX_NAME).read_text())
+        assert index["model"]["kind"] == "hero"
+        assert index["model"]["checkpoint"]["name"] == "hero_parity.ckpt"
+        assert index["model"]["checkpoint"]["sha256"] == file_sha256(checkpoint)
+        assert index["resolution"]["model_hw"] == [96, 128]
+        assert summary.cache["hits"] > 0  # each frame's matching features were reused as a source
+        for stem, entry in index["frames"].items():
+            maps = _maps(output, stem)
+            assert maps["depth"].shape == (96, 128) and maps["normal"].shape == (96, 128, 3)
+            assert maps["confidence"].shape == (96, 128)
+            assert pio.map_path(output, "preview", stem).is_file()
+            assert entry["status"] == "done" and len(entry["sources"]) == 2
+            (lo1, hi1), (lo2, hi2) = entry["depth_ranges"]
+            assert 0 < lo1 <= lo2 < hi2 <= hi1
+            depth = maps["depth"]
+            valid = depth > 0  # pixels the (random) sky head calls sky have depth 0
+            assert valid.mean() > 0.05 and abs(valid.mean() - entry["valid_fraction"]) < 1e-4
+            assert depth[valid].min() >= lo2 * 0.999 and depth[valid].max() <= hi2 * 1.001
+            assert np.isfinite(maps["normal"]).all() and np.isfinite(maps["confidence"]).all()
+    finally:
+        checkpoint.unlink(missing_ok=True)
