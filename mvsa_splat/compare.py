@@ -274,10 +274,17 @@ def views_from_capture(path: str | Path) -> list[PinholeView]:
 
 
 def camera_up(views: Sequence[PinholeView]) -> np.ndarray:
-    """The mean world 'up' of the cameras (OpenCV -y), a good vertical for rendering."""
+    """The mean world 'up' of the cameras (OpenCV -y), snapped to a world axis within ~10 degrees;
+    a good vertical for rendering."""
     up = -np.mean([v.world_T_cam[:3, 1] for v in views], axis=0)
     norm = np.linalg.norm(up)
-    return up / norm if norm > 1e-6 else np.array([0.0, 0.0, 1.0])
+    if norm < 1e-6:
+        return np.array([0.0, 0.0, 1.0])
+    up = up / norm
+    axis = int(np.argmax(np.abs(up)))
+    if abs(up[axis]) > 0.985:
+        up = np.sign(up[axis]) * np.eye(3)[axis]
+    return up
 
 
 # -------------------------------------------------------------------------------------- pipeline

@@ -170,6 +170,10 @@ def write_renders(
     return written
 
 
+def _md_cell(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
 def _fmt(value: float) -> str:
     return f"{value:.4f}"
 
@@ -194,7 +198,7 @@ def write_report(report_dir: Path, results: Sequence, settings: dict, renders: d
 
     md = ["# Mesh comparison", "", *[f"- {line}" for line in setting_lines], ""]
     md += ["| mesh | " + " | ".join(METRIC_HEADERS.values()) + " |", "|---" * (len(METRIC_HEADERS) + 1) + "|"]
-    md += [f"| {label} | " + " | ".join(_fmt(m[k]) for k in METRIC_HEADERS) + " |" for label, m in rows]
+    md += [f"| {_md_cell(label)} | " + " | ".join(_fmt(m[k]) for k in METRIC_HEADERS) + " |" for label, m in rows]
     md += ["", "Distances (accuracy, completion, chamfer) in capture units. Definitions: `mvsa_splat/compare.py`.", ""]
     md += ["## F-score against threshold", "", "![F-score against threshold](fscore_vs_threshold.png)", ""]
     if renders:
