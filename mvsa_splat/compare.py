@@ -24,8 +24,9 @@ Protocol (the ScanNet / TransformerFusion evaluation that MVSAnywhere reports: 2
 * ``--cull-to-views CAPTURE`` keeps only samples seen by at least one of the capture's cameras:
   in front of it, projecting inside its image, and not occluded by the reference mesh (a ray from
   the camera centre towards the sample must not hit the reference mesh more than ``cull_margin``
-  before the sample). Applied to reference and prediction samples alike, so that surfaces no
-  camera saw count neither as incomplete nor as inaccurate.
+  before the sample), optionally only up to ``cull_max_depth``. Applied to reference and
+  prediction samples alike, so that surfaces no camera saw count neither as incomplete nor as
+  inaccurate.
 
 Outputs in ``--report DIR``: ``metrics.json`` = ``{label: {accuracy, completion, chamfer,
 precision, recall, fscore, normal_consistency}}`` (floats, capture units), ``settings.json`` (the
@@ -227,10 +228,14 @@ def transform_samples(samples: SurfaceSamples, pose: np.ndarray) -> SurfaceSampl
 
 
 def visible_mask(
-    points: np.ndarray, views: Sequence[PinholeView], occluder: o3d.t.geometry.RaycastingScene, margin: float
+    points: np.ndarray,
+    views: Sequence[PinholeView],
+    occluder: o3d.t.geometry.RaycastingScene,
+    margin: float,
+    max_depth: float | None = None,
 ) -> np.ndarray:
-    """bool [N]: seen by at least one view (in front, inside the image, not hidden by ``occluder``
-    by more than ``margin`` in front of the point)."""
+    """bool [N]: seen by at least one view (in front, within ``max_depth`` z-depth when given, inside
+    the image, not hidden by ``occluder`` by more than ``margin`` in front of the point)."""
     seen = np.zeros(len(points), dtype=bool)
     for view in views:
         todo = np.flatnonzero(~seen)
@@ -243,6 +248,8 @@ def visible_mask(
             pix = cam @ view.K.T
             u, v = pix[:, 0] / z, pix[:, 1] / z
         inside = (z > 0) & (u >= 0) & (u < view.width) & (v >= 0) & (v < view.height)
+        if max_depth is not None:
+            inside &= z <= max_depth
         candidates = todo[inside]
         if len(candidates) == 0:
             continue
@@ -314,6 +321,8 @@ class CompareConfig:
     """Capture whose cameras define what counts: samples no camera saw are ignored."""
     cull_margin: float | None = None
     """Occlusion tolerance of the culling, capture units (default: the threshold)."""
+    cull_max_depth: float | None = None
+    """With --cull-to-views: a camera sees only up to this z-depth (capture units), e.g. the fusion's max depth."""
     seed: int = 0
     """Seed of the surface sampling (the same for every mesh)."""
     render: bool = True
@@ -352,7 +361,7 @@ def compare_meshes(config: CompareConfig, log=print) -> tuple[list[MeshCompariso
     if config.cull_to_views is not None:
         views = views_from_capture(config.cull_to_views)
         ref_scene = raycasting_scene(reference)
-        keep = visible_mask(ref_samples.points, views, ref_scene, margin)
+        keep = visible_mask(ref_samples.points, views, ref_scene, margin, config.cull_max_depth)
         if not keep.any():
             raise CullingError(f"{config.reference}: no reference sample is seen by the cameras of {config.cull_to_views}")
         ref_samples = SurfaceSamples(ref_samples.points[keep], ref_samples.normals[keep])
@@ -371,7 +380,7 @@ def compare_meshes(config: CompareConfig, log=print) -> tuple[list[MeshCompariso
             alignment = {"ref_T_mesh": pose.tolist(), "fitness": fitness, "inlier_rmse": rmse, "max_distance": max_distance}
         sampled = len(samples.points)
         if ref_scene is not None:
-            keep = visible_mask(samples.points, views, ref_scene, margin)
+            keep = visible_mask(samples.points, views, ref_scene, margin, config.cull_max_depth)
             if not keep.any():
                 raise CullingError(f"{path}: no sample of this mesh is seen by the cameras of {config.cull_to_views}")
             samples = SurfaceSamples(samples.points[keep], samples.normals[keep])
@@ -390,6 +399,7 @@ def compare_meshes(config: CompareConfig, log=print) -> tuple[list[MeshCompariso
         "align": config.align,
         "cull_to_views": None if config.cull_to_views is None else str(config.cull_to_views),
         "cull_margin": margin if config.cull_to_views is not None else None,
+        "cull_max_depth": config.cull_max_depth if config.cull_to_views is not None else None,
         "reference_samples_compared": len(ref_samples.points),
         "units": "capture units (those of the reference mesh and the capture poses)",
         "render_up": [float(x) for x in up],

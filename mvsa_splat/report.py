@@ -147,7 +147,7 @@ def write_renders(
     def shade_seen(points: np.ndarray, colours: np.ndarray) -> np.ndarray:
         if cull_views:
             colours = colours.copy()
-            colours[~visible_mask(points, cull_views, ref_scene, margin)] = UNSEEN_GREY
+            colours[~visible_mask(points, cull_views, ref_scene, margin, settings.get("cull_max_depth"))] = UNSEEN_GREY
         return colours
 
     written = {}

@@ -175,6 +175,9 @@ def test_visible_mask_frustum_and_occlusion():
     assert np.array_equal(seen, in_frustum & ~hidden)
     # a point in front of the occluder (between it and the camera) is visible
     assert compare.visible_mask(np.array([[0.0, 0.0, 0.7]]), [view], scene, margin=0.01).all()
+    # a depth limit below the plane's distance (1) hides it, above keeps it
+    assert not compare.visible_mask(points, [view], scene, margin=0.01, max_depth=0.9).any()
+    assert np.array_equal(compare.visible_mask(points, [view], scene, margin=0.01, max_depth=1.1), seen)
     # a second camera that sees everything adds the rest of the plane
     wide = PinholeView(np.array([[10.0, 0, 50], [0, 10.0, 50], [0, 0, 1]]), look_at(np.array([0.0, 0.0, 0.3]), np.zeros(3), np.array([0.0, 1.0, 0.0])), width, height)
     assert compare.visible_mask(points, [view, wide], scene, margin=0.01).all()
