@@ -43,6 +43,9 @@ class DemoConfig:
     """Image height of the synthetic capture."""
     iterations: int = 1500
     """Training iterations of each Splatfacto run (same schedule for both)."""
+    max_depth: float = 8.0
+    """Max depth fused into every mesh (capture units). The paper's 3.5 m (ScanNet) would drop the far
+    half of the synthetic room, whose depths reach 6 units; every mesh uses the same value."""
     checkpoint: Path | None = None
     """Official MVSAnywhere checkpoint (default: $MVSA_CHECKPOINT; without one, the plane sweep is used)."""
     device: str = "auto"
@@ -93,6 +96,15 @@ def _ns_train() -> list[str]:
 def _latest_config(run_dir: Path) -> Path | None:
     configs = sorted(run_dir.glob("*/config.yml"))
     return configs[-1] if configs else None
+
+
+def _reference_mesh(capture: Path) -> Path:
+    from mvsa_splat.captures import load_capture
+
+    truth = load_capture(capture).ground_truth
+    if truth is None or truth.mesh_path is None:
+        raise SystemExit(f"[demo] {capture}: the synthetic capture has no ground-truth mesh")
+    return truth.mesh_path
 
 
 def run(config: DemoConfig) -> dict:
@@ -151,19 +163,20 @@ def run(config: DemoConfig) -> dict:
     for label, cfg in configs.items():
         meshes[label] = out / "meshes" / f"{label}.ply"
         timings[f"mesh {label}"] = _step(
-            f"mesh {label}", mvsa + ["mesh", "--load-config", str(cfg), "--output", str(meshes[label])],
+            f"mesh {label}", mvsa + ["mesh", "--load-config", str(cfg), "--max-depth", str(config.max_depth), "--output", str(meshes[label])],
             meshes[label], config.fresh, logs,
         )
     meshes["mvsa-fusion"] = out / "meshes" / "mvsa-fusion.ply"
     timings["mesh fusion"] = _step(
-        "mesh MVSA-depth fusion", mvsa + ["mesh", "--from-depths", str(capture / "mvsa"), "--output", str(meshes["mvsa-fusion"])],
+        "mesh MVSA-depth fusion", mvsa + ["mesh", "--from-depths", str(capture / "mvsa"), "--max-depth", str(config.max_depth),
+                                    "--output", str(meshes["mvsa-fusion"])],
         meshes["mvsa-fusion"], config.fresh, logs,
     )
 
     report = out / "report"
     timings["compare"] = _step(
         "compare meshes",
-        mvsa + ["compare", "--reference", str(capture / "mesh.ply"), "--meshes", *map(str, meshes.values()),
+        mvsa + ["compare", "--reference", str(_reference_mesh(capture)), "--meshes", *map(str, meshes.values()),
                 "--labels", *meshes.keys(), "--cull-to-views", str(capture), "--report", str(report)],
         None, True, logs,
     )
