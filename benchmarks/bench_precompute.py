@@ -1,0 +1,232 @@
+"""Speed and memory of `mvsa_splat precompute` on a synthetic room capture.
+
+Prints frames/s (depth phase, and whole run) and peak RSS for the hero network with the parity
+recipe's synthetic weights (fp32 and bf16) and for the weights-free plane sweep, each with and
+without the per-frame feature cache (same invocation, same capture, same frames), plus the effect of
+``--keep-aspect`` on depth accuracy for a 16:9 capture (plane sweep, true depth known).
+
+Every configuration runs in a fresh child process so that its peak RSS is its own. The defaults
+(40 views at 160x120, 10 reference frames, model input 128x96) finish in a few minutes on 2 cores:
+
+    .venv/bin/python benchmarks/bench_precompute.py
+    .venv/bin/python benchmarks/bench_precompute.py --width 640 --height 480 --resolution 640x480 --frames 40
+    .venv/bin/python benchmarks/bench_precompute.py --device cuda --configs hero-fp32,hero-bf16
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+
+def _rss_bytes() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    return 0
+
+
+class PeakRSS:
+    """Samples this process's RSS every 10 ms while active."""
+
+    def __init__(self) -> None:
+        self.peak = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, _rss_bytes())
+            time.sleep(0.01)
+
+    def __enter__(self) -> "PeakRSS":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.peak = max(self.peak, _rss_bytes())
+
+
+def _parity_model(kind: str, resolution_hw: tuple[int, int], device: str):
+    import importlib.util
+
+    import mvsa
+
+    path = SHARED / "parity" / "fill_weights.py"
+    if not path.is_file():
+        raise SystemExit(f"{path} is missing: the hero benchmark uses the parity recipe's weights from ../shared")
+    spec = importlib.util.spec_from_file_location("mvsa_parity_fill_weights", path)
+    fill = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fill)
+    model = mvsa.build_model(kind, resolution_hw, init="empty")
+    state = model.state_dict()
+    state.update(fill.fill_state_dict(fill.read_manifest(SHARED / "parity" / f"{kind}_state_dict.tsv")))
+    model.load_state_dict(state, strict=True)
+    del state
+    return model.to(device).eval(), {"name": f"parity-{fill.RECIPE_VERSION}-{kind}", "sha256": None}
+
+
+def child(spec: dict) -> dict:
+    """One configuration, in this (fresh) process."""
+    import torch
+
+    from mvsa_splat.precompute import PrecomputeConfig, model_resolution, run_precompute
+
+    torch.set_num_threads(spec["threads"])
+    model = info = None
+    build_s = 0.0
+    if spec["model"] != "planesweep":
+        t0 = time.perf_counter()
+        resolution = model_resolution((spec["image_w"], spec["image_h"]), spec["resolution"], None, spec["keep_aspect"])
+        model, info = _parity_model(spec["model"], resolution, spec["device"])
+        build_s = time.perf_counter() - t0
+    config = PrecomputeConfig(
+        data=Path(spec["capture"]), output=Path(spec["output"]),
+        model="planesweep" if spec["model"] == "planesweep" else "mvsa",
+        resolution=spec["resolution"], keep_aspect=spec["keep_aspect"], num_sources=spec["num_sources"],
+        device=spec["device"], precision=spec["precision"], batch_size=spec["batch_size"],
+        frames=f"0:{spec['frames']}", overwrite=True, cache_mb=spec["cache_mb"], progress=False,
+    )
+    rss_before = _rss_bytes()
+    with PeakRSS() as peak:
+        summary = run_precompute(config, model=model, model_info=info)
+    result = {
+        "frames": summary.frames,
+        "depth_s": summary.seconds["depth"],
+        "total_s": summary.seconds["total"],
+        "depth_fps": summary.frames / summary.seconds["depth"],
+        "total_fps": summary.frames / summary.seconds["total"],
+        "build_s": build_s,
+        "rss_before_gb": rss_before / 2**30,
+        "peak_rss_gb": peak.peak / 2**30,
+        "cache": summary.cache,
+    }
+    if spec.get("ground_truth"):
+        result.update(_accuracy(Path(spec["capture"]), Path(spec["output"])))
+    return result
+
+
+def _accuracy(capture: Path, output: Path) -> dict:
+    import numpy as np
+
+    index = json.loads((output / "mvsa_index.json").read_text())
+    errors, confident = [], []
+    for stem in index["frames"]:
+        depth = np.load(output / "depth" / f"{stem}.npy")
+        conf = np.load(output / "confidence" / f"{stem}.npy")
+        true = np.load(capture / "ground_truth" / "depth" / f"{stem}.npy")
+        valid = (depth > 0) & (true > 0)
+        rel = np.abs(depth - true)[valid] / true[valid]
+        errors.append(rel)
+        confident.append(rel[conf[valid] >= 0.5])
+    errors, confident = np.concatenate(errors), np.concatenate(confident)
+    return {"abs_rel_median": float(np.median(errors)), "abs_rel_confident_median": float(np.median(confident)),
+            "inlier_1.03": float((errors < 0.03).mean()), "model_hw": index["resolution"]["model_hw"]}
+
+
+def _synth(root: Path, views: int, width: int, height: int) -> Path:
+    if not (root / "transforms.json").is_file():
+        from mvsa_splat.captures import synthesize_capture
+
+        synthesize_capture(root, scene="room", views=views, width=width, height=height, seed=0, colmap=False,
+                           nthreads=1, overwrite=True)
+    return root
+
+
+def _run_child(spec: dict) -> dict:
+    env = dict(os.environ, OMP_NUM_THREADS=str(spec["threads"]))
+    proc = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], cwd=REPO, env=env,
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"benchmark child failed ({spec['name']}):\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--views", type=int, default=40, help="views of the synthetic room capture")
+    parser.add_argument("--width", type=int, default=160)
+    parser.add_argument("--height", type=int, default=120)
+    parser.add_argument("--frames", type=int, default=10, help="reference frames processed (0..frames-1)")
+    parser.add_argument("--resolution", default="128x96", help="model input budget WxH")
+    parser.add_argument("--num-sources", type=int, default=7)
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--configs", default="planesweep,hero-fp32,hero-bf16")
+    parser.add_argument("--no-cache-for", default="planesweep,hero-fp32",
+                        help="configs also run with the cache disabled (to measure its gain)")
+    parser.add_argument("--aspect", action=argparse.BooleanOptionalAction, default=True,
+                        help="also measure --keep-aspect vs squashing on a 16:9 capture")
+    parser.add_argument("--aspect-capture", default="320x180", help="size of the 16:9 capture")
+    parser.add_argument("--aspect-keep", default="224x128", help="budget of the keep-aspect run")
+    parser.add_argument("--aspect-squash", default="192x160", help="4:3 size the squashed run uses (as the official 640x480)")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--workdir", type=Path, default=Path("/tmp/mvsa_bench_precompute"))
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(child(json.loads(args.child))))
+        return
+
+    args.workdir.mkdir(parents=True, exist_ok=True)
+    capture = _synth(args.workdir / f"room_{args.views}_{args.width}x{args.height}", args.views, args.width, args.height)
+    base = dict(capture=str(capture), image_w=args.width, image_h=args.height, resolution=args.resolution,
+                keep_aspect=True, num_sources=args.num_sources, device=args.device, batch_size=args.batch_size,
+                frames=min(args.frames, args.views), threads=args.threads)
+    runs = []
+    for name in [c for c in args.configs.split(",") if c]:
+        model, _, precision = name.partition("-")
+        for cache_mb in [2048] + ([0] if name in args.no_cache_for.split(",") else []):
+            spec = dict(base, name=name, model=model, precision=precision or "fp32", cache_mb=cache_mb,
+                        output=str(args.workdir / f"out_{name}_{cache_mb}"), ground_truth=model == "planesweep")
+            result = _run_child(spec)
+            runs.append((name, cache_mb, result))
+            print(f"{name:12s} cache={'on ' if cache_mb else 'off'} depth {result['depth_fps']:.3f} frames/s, "
+                  f"whole run {result['total_fps']:.3f} frames/s, peak RSS {result['peak_rss_gb']:.2f} GB "
+                  f"(before run {result['rss_before_gb']:.2f} GB), cache hits {result['cache']['hits']}", flush=True)
+
+    print(f"\n## precompute, {base['frames']} frames of a {args.views}-view {args.width}x{args.height} room, "
+          f"model input budget {args.resolution}, {args.num_sources} sources, {args.device}, {args.threads} threads")
+    print("| config | cache | depth frames/s | run frames/s | peak RSS GB | abs-rel (confident) |")
+    print("|---|---|---|---|---|---|")
+    for name, cache_mb, r in runs:
+        acc = f"{r['abs_rel_median']:.4f} ({r['abs_rel_confident_median']:.4f})" if "abs_rel_median" in r else "-"
+        print(f"| {name} | {'on' if cache_mb else 'off'} | {r['depth_fps']:.3f} | {r['total_fps']:.3f} | "
+              f"{r['peak_rss_gb']:.2f} | {acc} |")
+    by_key = {(n, c): r for n, c, r in runs}
+    for name in args.no_cache_for.split(","):
+        if (name, 2048) in by_key and (name, 0) in by_key:
+            gain = by_key[(name, 0)]["depth_s"] / by_key[(name, 2048)]["depth_s"]
+            print(f"feature cache gain, {name}: depth phase {gain:.2f}x faster with the cache")
+
+    if args.aspect:
+        wide_w, wide_h = (int(v) for v in args.aspect_capture.split("x"))
+        wide = _synth(args.workdir / f"room_{args.views}_{wide_w}x{wide_h}", args.views, wide_w, wide_h)
+        print(f"\n## aspect ratio: {wide_w}x{wide_h} capture, plane sweep, {base['frames']} frames")
+        print("| mode | model HxW | abs-rel median | abs-rel confident | inliers < 3 % |")
+        print("|---|---|---|---|---|")
+        for keep, resolution in ((True, args.aspect_keep), (False, args.aspect_squash)):
+            spec = dict(base, capture=str(wide), image_w=wide_w, image_h=wide_h, name="aspect", model="planesweep",
+                        precision="fp32", cache_mb=2048, keep_aspect=keep, resolution=resolution,
+                        output=str(args.workdir / f"out_aspect_{keep}"), ground_truth=True)
+            r = _run_child(spec)
+            h, w = r["model_hw"]
+            print(f"| {'keep-aspect, budget ' + resolution if keep else 'squashed to ' + resolution} | {h}x{w} | "
+                  f"{r['abs_rel_median']:.4f} | {r['abs_rel_confident_median']:.4f} | {r['inlier_1.03']:.3f} |",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
