@@ -91,7 +91,9 @@ class Renderer:
         self.sizes = np.array([p.shape[0] for p in pyramids[0]], dtype=np.int64)  # 256, 128, ..., 1
         blocks = [np.stack([p[level] for p in pyramids]).reshape(-1, 3) for level in range(len(self.sizes))]
         self.offsets = np.cumsum([0] + [len(b) for b in blocks[:-1]]).astype(np.int64)
-        self.atlas = np.ascontiguousarray(np.concatenate(blocks), dtype=np.float32)  # all levels of all materials
+        rgba = np.zeros((sum(len(b) for b in blocks), 4), dtype=np.uint8)
+        rgba[:, :3] = np.rint(np.concatenate(blocks) * 255.0).clip(0, 255)
+        self.atlas = rgba.view(np.uint32).ravel()  # all levels of all materials, RGBA8 packed: 1 gather per texel
         self._rays_cache: dict = {}
 
     def _camera_rays(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -103,22 +105,26 @@ class Renderer:
         return self._rays_cache[key]
 
     def _sample(self, material: np.ndarray, u: np.ndarray, v: np.ndarray, level: np.ndarray) -> np.ndarray:
-        """Bilinear texture lookup with wrap-around at per-pixel mip levels -> [N, 3]."""
-        size = self.sizes[level]  # [N] texels per side at the chosen level (a power of two)
+        """Bilinear texture lookup with wrap-around at per-pixel mip levels -> [N, 4] float32 in [0, 255]."""
+        size = np.take(self.sizes, level)  # [N] texels per side at the chosen level (a power of two)
         mask = size - 1
         x = u * size - 0.5
         y = -v * size - 0.5  # v grows upwards on surfaces, image rows grow downwards
         x0f, y0f = np.floor(x), np.floor(y)
-        fx, fy = (x - x0f).astype(np.float32)[:, None], (y - y0f).astype(np.float32)[:, None]
+        fx, fy = (x - x0f)[:, None], (y - y0f)[:, None]
         x0 = x0f.astype(np.int64) & mask
         y0 = y0f.astype(np.int64) & mask
         x1, y1 = (x0 + 1) & mask, (y0 + 1) & mask
-        base = self.offsets[level] + material * size * size
+        base = np.take(self.offsets, level) + material * size * size
         r0, r1 = base + y0 * size, base + y1 * size
-        atlas = self.atlas
-        top = atlas[r0 + x0] * (1 - fx) + atlas[r0 + x1] * fx
-        bottom = atlas[r1 + x0] * (1 - fx) + atlas[r1 + x1] * fx
-        return top * (1 - fy) + bottom * fy
+
+        def texel(index: np.ndarray) -> np.ndarray:
+            return np.take(self.atlas, index).view(np.uint8).reshape(-1, 4).astype(np.float32)
+
+        c00, c01, c10, c11 = texel(r0 + x0), texel(r0 + x1), texel(r1 + x0), texel(r1 + x1)
+        top = c00 + (c01 - c00) * fx
+        bottom = c10 + (c11 - c10) * fx
+        return top + (bottom - top) * fy
 
     def render(self, K: np.ndarray, world_T_cam: np.ndarray, width: int, height: int) -> dict[str, np.ndarray]:
         """-> image [H, W, 3] uint8 RGB, depth [H, W] float32 (0 = miss), normals [H, W, 3] float32, valid [H, W]."""
@@ -133,38 +139,36 @@ class Renderer:
         hits = self.scene.cast_rays(o3d.core.Tensor(rays), nthreads=self.nthreads)
         t_hit = hits["t_hit"].numpy()
         valid = np.isfinite(t_hit)
-        idx = np.nonzero(valid)[0]
-        attr = self.attributes[hits["primitive_ids"].numpy()[idx]]  # [M, 12]
-        bary = hits["primitive_uvs"].numpy()[idx]
-        depth_hit = t_hit[idx]  # z-depth, since the rays have unit z
+        all_valid = bool(valid.all())
+        # shade every pixel (misses use triangle 0 and are overwritten below): cheaper than gather/scatter
+        prim = hits["primitive_ids"].numpy().astype(np.int64)
+        depth = t_hit if all_valid else np.where(valid, t_hit, np.float32(0.0))  # z-depth: the rays have unit z
+        if not all_valid:
+            prim[~valid] = 0
+        attr = np.take(self.attributes, prim, axis=0)  # [N, 12]
+        bary = hits["primitive_uvs"].numpy()
 
         uv = attr[:, 0:2] + bary[:, :1] * attr[:, 2:4] + bary[:, 1:] * attr[:, 4:6]
         normal_world = attr[:, 6:9]
-        # mip level from the footprint: texels per pixel = ray length / f / |cos| * texels per unit
-        dirs_hit = dirs_world[idx]
-        ray_len = np.sqrt(np.einsum("ij,ij->i", dirs_hit, dirs_hit))
-        dot = np.einsum("ij,ij->i", normal_world, dirs_hit)
+        # mip level from the footprint: texels per pixel = z * ray length / (f |cos|) * texels per unit
+        ray_len = np.sqrt(np.einsum("ij,ij->i", dirs_world, dirs_world))
+        dot = np.einsum("ij,ij->i", normal_world, dirs_world)
         cos = np.maximum(np.abs(dot) / ray_len, 0.2)
-        footprint = np.log2(depth_hit * ray_len / (cos * np.float32(K[0, 0]))) + attr[:, 9]
+        footprint = np.log2(np.maximum(depth, 1e-6) * ray_len / (cos * np.float32(K[0, 0]))) + attr[:, 9]
         level = np.clip(np.rint(footprint), 0, len(self.sizes) - 1).astype(np.int64)
         albedo = self._sample(attr[:, 11].astype(np.int64), uv[:, 0], uv[:, 1], level)
-
-        n = width * height
-        colour = np.empty((n, 3), dtype=np.float32)
-        colour[idx] = albedo * attr[:, 10:11]
-        if len(idx) < n:
+        colour = albedo[:, :3] * (attr[:, 10:11] / 255.0)
+        if not all_valid:
             miss = np.nonzero(~valid)[0]
             if self.sky:
-                elevation = np.clip(dirs_world[miss, 2] / np.linalg.norm(dirs_world[miss], axis=1), 0.0, 1.0)[:, None]
+                elevation = np.clip(dirs_world[miss, 2] / ray_len[miss], 0.0, 1.0)[:, None]
                 colour[miss] = SKY_HORIZON * (1 - elevation) + SKY_ZENITH * elevation
             else:
                 colour[miss] = MISS_COLOUR
-        depth = np.zeros(n, dtype=np.float32)
-        depth[idx] = depth_hit
-        n_cam = normal_world @ rotation  # R^T n as row vectors
-        n_cam *= np.where(dot > 0, -1.0, 1.0).astype(np.float32)[:, None]  # face the camera
-        normals_cam = np.zeros((n, 3), dtype=np.float32)
-        normals_cam[idx] = n_cam
+        normals_cam = normal_world @ rotation  # R^T n as row vectors
+        normals_cam *= np.where(dot > 0, np.float32(-1.0), np.float32(1.0))[:, None]  # face the camera
+        if not all_valid:
+            normals_cam[~valid] = 0.0
         image = (np.clip(colour, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
         return {
             "image": image.reshape(height, width, 3),
