@@ -192,9 +192,16 @@ class MVSASplatfactoModel(SplatfactoModel):
             from mvsa_splat.raster_cpu import rasterization
         return rasterization
 
-    def _render_geometry(self) -> bool:
-        """Whether this render carries expected depth and Gaussian normals."""
-        return self.config.regularise or not self.training
+    def _needed_renders(self) -> Tuple[bool, bool]:
+        """(expected depth, Gaussian normals): what this render must carry. Evaluation renders
+        both; training only what the regularisers active at this step use."""
+        if not self.training:
+            return True, True
+        cfg = self.config
+        active = {t for t in REGULARISER_TERMS if cfg.regularise and self._term_weight(t) > 0}
+        depth = cfg.output_depth_during_training or bool(active & {"depth", "depth_normal"})
+        normals = "normal" in active or ("depth_normal" in active and cfg.depth_normal_temperature > 0)
+        return depth or normals, normals
 
     def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
         if not isinstance(camera, Cameras):
@@ -229,8 +236,8 @@ class MVSASplatfactoModel(SplatfactoModel):
         sh_degree_to_use = None
         if self.config.sh_degree > 0:
             sh_degree_to_use = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
-        geometry = self._render_geometry()
-        if geometry:
+        with_depth, with_normals = self._needed_renders()
+        if with_normals:
             if sh_degree_to_use is not None:
                 coeffs = torch.cat((features_dc[:, None, :], features_rest), dim=1)  # [N, K, 3]
                 rgb_colours = evaluate_sh(sh_degree_to_use, coeffs, means, viewmat)  # [1, N, 3]
@@ -244,7 +251,7 @@ class MVSASplatfactoModel(SplatfactoModel):
             if sh_degree_to_use is None:
                 colours = torch.sigmoid(colours).squeeze(1)
             sh_arg = sh_degree_to_use
-            render_mode = "RGB+ED" if self.config.output_depth_during_training else "RGB"
+            render_mode = "RGB+ED" if with_depth else "RGB"
 
         render, alpha, self.info = self._rasterization()(
             means=means,
@@ -280,7 +287,7 @@ class MVSASplatfactoModel(SplatfactoModel):
             outputs["depth"] = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)  # [H, W, 1]
         else:
             outputs["depth"] = None  # type: ignore[assignment]
-        if geometry:
+        if with_normals:
             outputs["normal"] = F.normalize(render[0, ..., 3:6], dim=-1, eps=1e-12)  # [H, W, 3]
         if background.shape[0] == 3 and not self.training:
             background = background.expand(H, W, 3)
@@ -332,20 +339,21 @@ class MVSASplatfactoModel(SplatfactoModel):
             mask = self._downscale_if_required(batch["mask"].float()).to(self.device)[..., 0]
             weight = weight * (mask > 0.5).to(weight.dtype)
         depth = outputs["depth"][..., 0]  # [H, W]
-        normal = outputs["normal"]  # [H, W, 3]
+        normal = outputs.get("normal")  # [H, W, 3], rendered when a term needs it
         if "depth" in image_terms:
             image = self.get_gt_img(batch["image"])[..., :3] if self.config.depth_loss == "edge_aware_log_l1" else None
             terms["depth"] = losses.depth_loss(
                 depth, prior_depth, weight, self.config.depth_loss, image, self.config.depth_edge_gamma
             )
-        if "normal" in image_terms:
+        if "normal" in image_terms and normal is not None:
             terms["normal"] = losses.normal_loss(normal, prior_normal, weight)
         if "depth_normal" in image_terms:
             assert self._last_K is not None
             depth_normal = losses.normals_from_rendered_depth(depth, self._last_K)
             temperature = self.config.depth_normal_temperature
             terms["depth_normal"] = losses.depth_normal_loss(
-                depth_normal, prior_normal, weight, normal if temperature > 0 else None, max(temperature, 1e-6)
+                depth_normal, prior_normal, weight, normal if temperature > 0 and normal is not None else None,
+                max(temperature, 1e-6),
             )
         return terms
 

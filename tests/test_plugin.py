@@ -137,6 +137,31 @@ def test_maps_arrive_in_nerfstudio_units_and_the_render_frame(captures):
     assert cos.median() > math.cos(math.radians(8.0))
 
 
+def test_depth_scale_follows_the_poses_also_with_applied_scale(captures, tmp_path):
+    """Capture units -> nerfstudio units is the factor between the capture's camera baselines and
+    nerfstudio's, also when transforms.json carries an `applied_scale` (which nerfstudio folds
+    into dataparser_scale but not into the poses)."""
+    import json
+    import shutil
+
+    import numpy as np
+
+    copy_root = tmp_path / "applied"
+    shutil.copytree(captures["plain"], copy_root)
+    meta = json.loads((copy_root / "transforms.json").read_text())
+    meta["applied_scale"] = 2.5
+    (copy_root / "transforms.json").write_text(json.dumps(meta))
+    for root in (captures["plain"], copy_root):
+        dm = _pipeline(root).datamanager
+        poses = np.array([f["transform_matrix"] for f in meta["frames"]])[:, :3, 3]
+        names = [Path(f["file_path"]).stem for f in meta["frames"]]
+        order = [names.index(Path(p).stem) for p in dm.train_dataset.image_filenames]
+        ns_centres = dm.train_dataset.cameras.camera_to_worlds[:, :3, 3].double().numpy()
+        ratio = np.linalg.norm(ns_centres[1:] - ns_centres[:1], axis=1) / np.linalg.norm(poses[order][1:] - poses[order][:1], axis=1)
+        assert np.allclose(ratio, dm.depth_scale, rtol=1e-4)
+    assert dm.train_dataparser_outputs.dataparser_scale == pytest.approx(2.5 * dm.depth_scale)
+
+
 def test_scaled_capture_gives_the_same_losses(captures):
     """A capture with every length x37 (and its maps x37) gives the same batches, renders and
     regulariser values: the maps are converted with the dataparser's scale."""

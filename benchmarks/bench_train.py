@@ -1,0 +1,228 @@
+"""Quality and speed of mvsa-splatfacto against plain Splatfacto, on CPU, on a synthetic room.
+
+    .venv/bin/python benchmarks/bench_train.py [--iterations 600] [--views 24] [--width 128 --height 96]
+
+Trains, in lock-step on the same machine (so that the load of other processes hits every run
+alike), for the same number of iterations:
+- ``splatfacto``: plain Splatfacto — ``mvsa-splatfacto --pipeline.model.regularise False`` (same
+  CPU rasteriser, same schedule, no MVSA term);
+- ``mvsa (true+noise)``: mvsa-splatfacto with oracle maps: true depth x (1 + ~3 % relative noise),
+  true normals + a few degrees of noise;
+- ``mvsa (planesweep)``: mvsa-splatfacto with maps from ``mvsa_splat precompute --model planesweep``
+  (when --planesweep, the default).
+Then renders every view at full resolution and prints the rendered depth's error against the true
+depth (abs-rel, inliers within 5 %), PSNR on the held-out and training views, and the per-iteration
+time of each run relative to plain Splatfacto (median of paired steps). Writes OUT/bench_train.json.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Dict, List, Optional
+
+import numpy as np
+import torch
+import tyro
+
+
+@dataclass
+class BenchConfig:
+    out: Path = Path("outputs/bench_train")
+    """Work folder (captures, maps, results)."""
+    scene: str = "room"
+    """Synthetic scene of `mvsa_splat synth`."""
+    views: int = 24
+    """Views of the synthetic capture (nerfstudio holds out 10 % for evaluation)."""
+    width: int = 128
+    """Image width."""
+    height: int = 96
+    """Image height."""
+    points: int = 3000
+    """SfM-like seed points."""
+    iterations: int = 600
+    """Training iterations of every run."""
+    resolution_schedule: int = 200
+    """Splatfacto doubles the training resolution every this many steps (1/4 -> full)."""
+    refine_start: int = 300
+    """First densification step (Splatfacto's warmup_length)."""
+    noise: float = 0.03
+    """Relative depth noise of the oracle maps."""
+    normal_noise_deg: float = 5.0
+    """Normal noise of the oracle maps (degrees)."""
+    planesweep: bool = True
+    """Also train with maps precomputed by the weights-free plane sweep."""
+    threads: int = 2
+    """torch CPU threads."""
+    seed: int = 0
+    """Seed of the capture, the noise and the training."""
+
+
+def _synthesize(cfg: BenchConfig) -> Path:
+    from mvsa_splat.captures.synth import synthesize_capture
+
+    root = cfg.out / f"{cfg.scene}_{cfg.views}v_{cfg.width}x{cfg.height}_s{cfg.seed}"
+    if not (root / "transforms.json").is_file():
+        synthesize_capture(root, scene=cfg.scene, views=cfg.views, width=cfg.width, height=cfg.height,
+                           points=cfg.points, seed=cfg.seed, colmap=False)
+    return root
+
+
+def _planesweep_maps(root: Path) -> Optional[Path]:
+    output = root / "mvsa_planesweep"
+    if (output / "mvsa_index.json").is_file() and len(list((output / "depth").glob("*.npy"))) > 0:
+        return output
+    try:
+        from mvsa_splat.precompute import PrecomputeConfig, run_precompute
+    except ImportError as error:  # precompute not available: skip this run
+        print(f"planesweep maps skipped: {error}")
+        return None
+    tick = time.perf_counter()
+    run_precompute(PrecomputeConfig(data=root, model="planesweep", output=output, progress=False))
+    print(f"planesweep precompute: {time.perf_counter() - tick:.1f} s")
+    return output
+
+
+def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: bool, name: str):
+    from mvsa_splat.config import mvsa_splatfacto
+
+    config = copy.deepcopy(mvsa_splatfacto.config)
+    config.experiment_name = name
+    config.output_dir = cfg.out / "runs"
+    config.timestamp = "bench"
+    config.vis = "tensorboard"
+    config.max_num_iterations = cfg.iterations
+    config.machine.device_type = "cpu"
+    config.steps_per_save = 10**9
+    config.pipeline.datamanager.data = data
+    config.pipeline.datamanager.mvsa_dir = maps
+    config.pipeline.datamanager.cache_images = "cpu"
+    model = config.pipeline.model
+    model.regularise = regularise
+    model.resolution_schedule = cfg.resolution_schedule
+    model.warmup_length = cfg.refine_start
+    config.pipeline.__post_init__()
+    config.set_timestamp()
+    torch.manual_seed(cfg.seed)
+    trainer = config.setup(local_rank=0, world_size=1)
+    trainer.setup()
+    return trainer
+
+
+def _step(trainer, step: int) -> float:
+    """One iteration exactly as nerfstudio's Trainer.train runs it, minus logging; seconds."""
+    from nerfstudio.engine.callbacks import TrainingCallbackLocation
+
+    tick = time.perf_counter()
+    trainer.pipeline.train()
+    for callback in trainer.callbacks:
+        callback.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
+    trainer.train_iteration(step)
+    for callback in trainer.callbacks:
+        callback.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+    return time.perf_counter() - tick
+
+
+@torch.no_grad()
+def _evaluate(trainer, root: Path) -> Dict[str, float]:
+    """Rendered depth vs the true depth over all views; PSNR on held-out and training views."""
+    pipeline = trainer.pipeline
+    model, dm = pipeline.model, pipeline.datamanager
+    model.eval()
+    scale = dm.depth_scale  # capture units -> nerfstudio units
+    rel_errors: List[np.ndarray] = []
+    covered = total = 0
+    psnr: Dict[str, List[float]] = {"train": [], "eval": []}
+    for split, dataset in (("train", dm.train_dataset), ("eval", dm.eval_dataset)):
+        for index in range(len(dataset)):
+            camera = dataset.cameras[index : index + 1]
+            out = model.get_outputs_for_camera(camera)
+            stem = Path(dataset.image_filenames[index]).stem
+            truth = np.load(root / "ground_truth" / "depth" / f"{stem}.npy") * scale
+            depth = out["depth"][..., 0].numpy()
+            alpha = out["accumulation"][..., 0].numpy()
+            valid = truth > 0
+            good = valid & (alpha > 0.5)
+            covered, total = covered + int(good.sum()), total + int(valid.sum())
+            rel_errors.append(np.abs(depth[good] - truth[good]) / truth[good])
+            image = dataset.get_image_float32(index)[..., :3]
+            mse = float(((out["rgb"] - image) ** 2).mean())
+            psnr[split].append(-10.0 * math.log10(max(mse, 1e-12)))
+    model.train()
+    rel = np.concatenate(rel_errors)
+    return {
+        "depth_abs_rel_mean": float(rel.mean()),
+        "depth_abs_rel_median": float(np.median(rel)),
+        "depth_inliers_5pct": float((rel < 0.05).mean()),
+        "coverage": covered / max(total, 1),
+        "psnr_eval": float(np.mean(psnr["eval"])) if psnr["eval"] else float("nan"),
+        "psnr_train": float(np.mean(psnr["train"])),
+        "gaussians": int(model.num_points),
+    }
+
+
+def _map_error(root: Path, maps: Path) -> float:
+    """Median abs-rel of a set of maps against the true depth (valid pixels of both)."""
+    errors = []
+    for path in sorted((maps / "depth").glob("*.npy")):
+        prior = np.load(path)
+        truth = np.load(root / "ground_truth" / "depth" / path.name)
+        if prior.shape != truth.shape:
+            continue
+        ok = (prior > 0) & (truth > 0)
+        errors.append(np.abs(prior[ok] - truth[ok]) / truth[ok])
+    return float(np.median(np.concatenate(errors))) if errors else float("nan")
+
+
+def main(cfg: BenchConfig) -> dict:
+    torch.set_num_threads(cfg.threads)
+    from mvsa_splat.data import write_maps_from_ground_truth
+
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    root = _synthesize(cfg)
+    oracle = write_maps_from_ground_truth(root, cfg.noise, cfg.normal_noise_deg, seed=cfg.seed, output=root / "mvsa_oracle")
+    runs = {"splatfacto": (None, False), "mvsa (true+noise)": (oracle, True)}
+    if cfg.planesweep:
+        sweep = _planesweep_maps(root)
+        if sweep is not None:
+            runs["mvsa (planesweep)"] = (sweep, True)
+    trainers = {name: _trainer(cfg, root, maps, reg, name.split(" ")[0] + str(i)) for i, (name, (maps, reg)) in enumerate(runs.items())}
+    times: Dict[str, List[float]] = {name: [] for name in trainers}
+    tick = time.perf_counter()
+    for step in range(cfg.iterations):
+        for name, trainer in trainers.items():
+            times[name].append(_step(trainer, step))
+        if (step + 1) % 100 == 0:
+            print(f"step {step + 1}/{cfg.iterations}  {time.perf_counter() - tick:.0f} s")
+    results = {}
+    for name, trainer in trainers.items():
+        steady = times[name][10:] or times[name]
+        base = times["splatfacto"][10:] or times["splatfacto"]
+        ratios = [t / b for t, b in zip(steady, base)]
+        results[name] = {
+            **_evaluate(trainer, root),
+            "ms_per_iter_median": 1000 * statistics.median(steady),
+            "time_vs_splatfacto": statistics.median(ratios),
+        }
+        maps = runs[name][0]
+        results[name]["prior_abs_rel_median"] = _map_error(root, maps) if maps is not None else float("nan")
+    header = f"{'run':<20} {'depth absrel':>12} {'median':>8} {'<5%':>6} {'cover':>6} {'PSNR ev':>8} {'PSNR tr':>8} {'#G':>6} {'ms/it':>7} {'x splat':>7} {'prior':>7}"
+    print(f"\n{cfg.scene}, {cfg.views} views {cfg.width}x{cfg.height}, {cfg.iterations} iterations, CPU ({cfg.threads} threads)")
+    print(header)
+    for name, r in results.items():
+        print(f"{name:<20} {r['depth_abs_rel_mean']:>12.4f} {r['depth_abs_rel_median']:>8.4f} {r['depth_inliers_5pct']:>6.3f} "
+              f"{r['coverage']:>6.3f} {r['psnr_eval']:>8.2f} {r['psnr_train']:>8.2f} {r['gaussians']:>6d} "
+              f"{r['ms_per_iter_median']:>7.1f} {r['time_vs_splatfacto']:>7.3f} {r['prior_abs_rel_median']:>7.4f}")
+    report = {"config": {k: str(v) for k, v in asdict(cfg).items()}, "results": results}
+    (cfg.out / "bench_train.json").write_text(json.dumps(report, indent=2))
+    print(f"\nwrote {cfg.out / 'bench_train.json'}")
+    return report
+
+
+if __name__ == "__main__":
+    main(tyro.cli(BenchConfig))
