@@ -115,6 +115,7 @@ class PlaneSweep:
 
     @staticmethod
     def _batch_inputs(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K):
+        ref_image, src_images = torch.as_tensor(ref_image), torch.as_tensor(src_images)
         if ref_image.dim() == 3:
             ref_image = ref_image.unsqueeze(0)
             src_images = src_images.unsqueeze(0) if src_images.dim() == 4 else src_images
@@ -265,11 +266,13 @@ class PlaneSweep:
             src_K: [B, M, 3, 3] or [M, 3, 3] source intrinsics (default: ``K`` for all).
 
         Returns:
-            MVSAPrediction with ``depth`` [B, H, W] (input resolution), ``sky = None``, the range of
+            MVSAPrediction with ``depth`` [B, H, W] (input resolution; [H, W] for unbatched
+            inputs, as ``MVSA.predict``), ``sky = None``, the range of
             every pass and per pass ``depth_bhw`` / ``score_bhw`` (working grid; the score is the
             aggregated NCC of the chosen plane, in [-1, 1]) and ``depth_planes_bd``.
         """
         cfg = self.config
+        unbatched = torch.as_tensor(ref_image).dim() == 3
         ref_image, src_images, K, src_K, ref_pose, src_pose, (H, W) = self._batch_inputs(
             ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K
         )
@@ -343,4 +346,6 @@ class PlaneSweep:
                 torch.log(depth_w).unsqueeze(1), size=(H, W), mode="bilinear", align_corners=False
             )
             depth = torch.exp(log_depth).squeeze(1)
+        if unbatched:  # as MVSA.predict: unbatched inputs give a [H, W] depth map
+            depth = depth[0]
         return MVSAPrediction(depth=depth, sky=None, depth_ranges=depth_ranges, outputs=outputs)

@@ -40,8 +40,8 @@ def scene():
 
 
 def _at_matching_grid(depth: torch.Tensor) -> torch.Tensor:
-    """[B, 480, 640] -> [120, 160]: the 4x4 block mean is the value at the matching pixel centre."""
-    return F.avg_pool2d(depth[:, None], 4)[0, 0]
+    """[480, 640] -> [120, 160]: the 4x4 block mean is the value at the matching pixel centre."""
+    return F.avg_pool2d(depth[None, None], 4)[0, 0]
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def prediction(scene) -> MVSAPrediction:
 
 def test_recovers_fixture_depth(scene, prediction):
     assert isinstance(prediction, MVSAPrediction)
-    assert prediction.depth.shape == (1, 480, 640)
+    assert prediction.depth.shape == (480, 640)  # unbatched inputs, as MVSA.predict
     assert prediction.sky is None
     assert prediction.num_passes == 2
     depth = _at_matching_grid(prediction.depth)
@@ -110,7 +110,8 @@ def test_given_range_batching_and_dtypes(scene):
     # unbatched inputs, uint8 images and per-source intrinsics give the same answer
     same = sweep.predict(ref_u8, src_u8, K, scene["ref_pose"], scene["src_pose"][:2],
                          depth_range=(2.0, 4.0), num_refinements=0, src_K=K.expand(2, 3, 3))
-    assert torch.allclose(same.depth, given.depth, rtol=1e-4)
+    assert same.depth.shape == (120, 160)
+    assert torch.allclose(same.depth, given.depth[0], rtol=1e-4)
     # a batch of two identical references gives two identical maps
     two = sweep.predict(ref.expand(2, -1, -1, -1), src[None].expand(2, -1, -1, -1, -1), K,
                         scene["ref_pose"][None].expand(2, 4, 4), scene["src_pose"][None, :2].expand(2, -1, -1, -1),
