@@ -41,14 +41,20 @@ from mvsa_splat.precompute_phases import phase_depth, phase_confidence
 
 PIPELINE_VERSION = "mvsa-precompute/1"
 SIZE_MULTIPLE = 32
+ASPECT_RULE = ("H a multiple of 32, W the multiple of 32 nearest to H x capture aspect, the largest such "
+               "size within the pixel budget")
 
 
-class SettingsChangedError(ValueError):
+class PrecomputeInputError(ValueError):
+    """Bad input to the precompute (the message says what and how to fix it)."""
+
+
+class SettingsChangedError(PrecomputeInputError):
     """The output folder holds results made with other settings."""
 
 
-class SelectionError(ValueError):
-    """A ``--frames`` or ``--resolution`` value that cannot be parsed."""
+class SelectionError(PrecomputeInputError):
+    """A ``--frames``, ``--resolution`` or ``--output`` value that cannot be used."""
 
 
 @dataclass
@@ -68,7 +74,8 @@ class PrecomputeConfig:
     max_pixels: Optional[int] = None
     """Pixel budget of the model input (overrides the area of --resolution)."""
     keep_aspect: bool = True
-    """Keep the capture's aspect within the budget (sides multiples of 32) instead of squashing."""
+    """Keep the capture's aspect within the budget instead of squashing: H a multiple of 32, W the multiple of 32
+    nearest H x aspect, the largest such size within the budget (640x480 budget: 16:9 -> 736x416)."""
     num_sources: int = 7
     """Source views per reference frame."""
     device: str = "cpu"
@@ -217,85 +224,42 @@ CONVENTIONS = {
 def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None = None) -> PrecomputeSummary:
     """Run both phases (see the module docstring); ``model``/``model_info``: an already built
     estimator and the description of its weights instead of ``--checkpoint`` (benchmarks)."""
-    from mvsa.frames import select_sources, typical_baseline
-    try:
-        from mvsa_splat.captures import load_capture
-    except ImportError:  # the package without its re-exports
-        from mvsa_splat.captures.load import load_capture
+    from mvsa_splat.captures import load_capture
     from mvsa_splat.precompute_model import build_estimator
 
     if config.num_threads:
         torch.set_num_threads(config.num_threads)
     rank = dist_utils.setup(config.device)
-    device = dist_utils.rank_device(config.device, rank)
     started = time.perf_counter()
     try:
         capture = load_capture(config.data)
         frames = list(capture.frames)
         stems = [frame_stem(f) for f in frames]
-        if len(set(stems)) != len(stems):
-            raise ValueError(f"{config.data}: two images share a file stem; their maps would overwrite each other")
         if len(frames) < 2:
-            raise ValueError(f"{config.data}: precompute needs at least 2 posed frames, found {len(frames)}")
+            raise PrecomputeInputError(f"{config.data}: precompute needs at least 2 posed frames, found {len(frames)}")
         poses = np.stack([np.asarray(f.world_T_cam, dtype=np.float64) for f in frames])  # [N, 4, 4]
         selected = parse_frames(config.frames, stems)
-        output = Path(config.output) if config.output else Path(config.data) / "mvsa"
-        if output.suffix == ".json":
-            raise SelectionError(f"--output {output}: expected a folder")
-        if Path(config.data).is_file():
-            output = Path(config.output) if config.output else Path(config.data).parent / "mvsa"
+        output = output_dir(config)
         resolution_hw = model_resolution((frames[0].width, frames[0].height), config.resolution,
                                          config.max_pixels, config.keep_aspect)
         cache = FeatureCache(config.cache_mb * 2**20)
-        estimator = build_estimator(config.model, config.checkpoint, resolution_hw, device,
-                                    config.precision, config.sky_threshold, cache, model, model_info)
-        baseline = typical_baseline(poses)
-        scale = baseline / 0.05 if baseline > 0 else 1.0  # select_sources' own scale-free mapping, once
-        sources = {i: [int(s) for s in select_sources(poses, i, num_sources=config.num_sources,
-                                                      mode="scale_free", translation_scale=scale)]
-                   for i in selected}
-        settings = {
-            "pipeline": PIPELINE_VERSION,
-            "model_kind": estimator.kind,
-            "checkpoint_sha256": estimator.checkpoint["sha256"] if estimator.checkpoint else None,
-            "model_resolution_hw": list(resolution_hw),
-            "keep_aspect": config.keep_aspect,
-            "num_sources": config.num_sources,
-            "num_refinements": 1,
-            "precision": config.precision,
-            "sky_threshold": config.sky_threshold,
-            "confidence_rel_depth": config.confidence_rel_depth,
-            "confidence_reproj_px": config.confidence_reproj_px,
-            "normal_dtype": config.normal_dtype,
-            "normal_smoothing": config.normal_smoothing,
-            "capture": capture_fingerprint(poses, [np.asarray(f.K) for f in frames], stems),
-        }
+        estimator = build_estimator(config.model, config.checkpoint, resolution_hw,
+                                    dist_utils.rank_device(config.device, rank), config.precision,
+                                    config.sky_threshold, cache, model, model_info)
+        settings = _settings(config, estimator, resolution_hw, poses, frames, stems)
         digest = settings_hash(settings)
         _check_settings(output, settings, digest, config.overwrite, rank)
-        header = {
-            "format": "mvsa_index/1",
-            "tool": {"name": "mvsa_splat precompute", "version": __version__, "pipeline": PIPELINE_VERSION},
-            "capture": str(Path(config.data).resolve()),
-            "settings": settings,
-            "settings_hash": digest,
-            "model": {"kind": estimator.kind, "checkpoint": estimator.checkpoint},
-            "resolution": {"model_hw": list(resolution_hw), "budget": config.max_pixels or config.resolution,
-                           "keep_aspect": config.keep_aspect, "rule": "H multiple of 32, W = multiple of 32 "
-                           "nearest H*aspect, largest area within the budget"},
-            "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
-            "conventions": CONVENTIONS,
-            "layout": {kind: f"{kind}/<stem>{ext}" for kind, ext in pio.MAP_DIRS.items()},
-        }
+        thresholds = ConsistencyThresholds(config.confidence_rel_depth, config.confidence_reproj_px)
         ctx = RunContext(config, capture, frames, stems, poses, output, estimator, cache, rank, digest,
-                         header, sources, ConsistencyThresholds(config.confidence_rel_depth,
-                                                                config.confidence_reproj_px))
+                         _header(config, settings, digest, estimator), select_all(poses, selected, config.num_sources),
+                         thresholds)
         mine = dist_utils.shard(selected, rank)
         summary = PrecomputeSummary(output=output, index_path=output / pio.INDEX_NAME, frames=len(selected))
         try:
             t0 = time.perf_counter()
             summary.depth_computed, summary.depth_skipped = phase_depth(ctx, mine)
             summary.seconds["depth"] = round(time.perf_counter() - t0, 3)
-            dist_utils.barrier(rank)
+            dist_utils.barrier(rank)  # the second phase reads every rank's depths
             t0 = time.perf_counter()
             summary.confidence_computed, summary.confidence_skipped = phase_confidence(ctx, mine)
             summary.seconds["confidence"] = round(time.perf_counter() - t0, 3)
@@ -313,6 +277,62 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         return summary
     finally:
         dist_utils.teardown(rank)
+
+
+def output_dir(config: PrecomputeConfig) -> Path:
+    if config.output is not None:
+        if Path(config.output).suffix == ".json":
+            raise SelectionError(f"--output {config.output}: expected a folder")
+        return Path(config.output)
+    data = Path(config.data)
+    return (data.parent if data.is_file() else data) / "mvsa"
+
+
+def select_all(poses: np.ndarray, selected: list[int], num_sources: int) -> dict[int, list[int]]:
+    """Scale-free sources of every selected frame (the capture's baseline estimated once)."""
+    from mvsa.frames import select_sources, typical_baseline
+
+    baseline = typical_baseline(poses)
+    scale = baseline / 0.05 if baseline > 0 else 1.0  # the mapping select_sources itself uses
+    return {i: [int(s) for s in select_sources(poses, i, num_sources=num_sources, mode="scale_free",
+                                               translation_scale=scale)] for i in selected}
+
+
+def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames, stems) -> dict:
+    """Everything the maps depend on (hashed; a change needs --overwrite). Device, batch size and
+    threads only change float rounding and are left out."""
+    return {
+        "pipeline": PIPELINE_VERSION,
+        "model_kind": estimator.kind,
+        "checkpoint_sha256": estimator.checkpoint["sha256"] if estimator.checkpoint else None,
+        "model_resolution_hw": list(resolution_hw),
+        "keep_aspect": config.keep_aspect,
+        "num_sources": config.num_sources,
+        "num_refinements": 1,
+        "precision": config.precision,
+        "sky_threshold": config.sky_threshold,
+        "confidence_rel_depth": config.confidence_rel_depth,
+        "confidence_reproj_px": config.confidence_reproj_px,
+        "normal_dtype": config.normal_dtype,
+        "normal_smoothing": config.normal_smoothing,
+        "capture": capture_fingerprint(poses, [np.asarray(f.K) for f in frames], stems),
+    }
+
+
+def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator) -> dict:
+    return {
+        "format": "mvsa_index/1",
+        "tool": {"name": "mvsa_splat precompute", "version": __version__, "pipeline": PIPELINE_VERSION},
+        "capture": str(Path(config.data).resolve()),
+        "settings": settings,
+        "settings_hash": digest,
+        "model": {"kind": estimator.kind, "checkpoint": estimator.checkpoint},
+        "resolution": {"model_hw": settings["model_resolution_hw"], "budget": config.max_pixels or config.resolution,
+                       "keep_aspect": config.keep_aspect, "rule": ASPECT_RULE if config.keep_aspect else "as given"},
+        "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
+        "conventions": CONVENTIONS,
+        "layout": {kind: f"{kind}/<stem>{ext}" for kind, ext in pio.MAP_DIRS.items()},
+    }
 
 
 def _check_settings(output: Path, settings: dict, digest: str, overwrite: bool, rank) -> None:
@@ -392,7 +412,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from mvsa_splat.captures import CaptureError
     from mvsa_splat.precompute_model import FrameImageError
 
-    return (SettingsChangedError, SelectionError, pio.IndexFileError, CheckpointError, SourceSelectionError,
+    return (PrecomputeInputError, pio.IndexFileError, CheckpointError, SourceSelectionError,
             MVSAInputError, PlaneSweepInputError, CaptureError, FrameImageError)
 
 

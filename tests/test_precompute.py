@@ -323,10 +323,12 @@ def _run_cli(args: list[str], **kwargs) -> subprocess.Popen:
 
 
 def test_two_process_torchrun_matches_one_process(room, room_run, tmp_path):
+    """Two gloo ranks, two reference frames per forward: the same files as one process, one frame."""
     output, _, _ = room_run
     out2 = tmp_path / "two"
     proc = _run_cli(["-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvsa_splat",
-                     "precompute", "--data", str(room), "--output", str(out2), *FAST, *SUBSET])
+                     "precompute", "--data", str(room), "--output", str(out2), *FAST, *SUBSET,
+                     "--batch-size", "2"])
     log, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, log[-3000:]
     index = json.loads((out2 / pio.INDEX_NAME).read_text())
@@ -422,3 +424,42 @@ def test_hero_with_parity_weights_end_to_end(tmp_path):
             assert np.isfinite(maps["normal"]).all() and np.isfinite(maps["confidence"]).all()
     finally:
         checkpoint.unlink(missing_ok=True)
+
+
+def test_ctrl_c_keeps_finished_frames_and_saves_the_index(room, tmp_path):
+    output = tmp_path / "interrupted"
+    proc = _run_cli(["-m", "mvsa_splat", "precompute", "--data", str(room), "--output", str(output), *FAST,
+                     "--frames", "0:5"])
+    first_depth = pio.map_path(output, "depth", "frame_00000")
+    deadline = time.time() + 300
+    while not first_depth.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    log, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, log[-2000:]
+    assert "rerun the same command to resume" in log
+    index = json.loads((output / pio.INDEX_NAME).read_text())
+    assert index["run"]["finished"] is False
+    assert index["frames"]["frame_00000"]["status"] in ("depth", "done")
+    assert len(index["frames"]) < 5
+
+
+def test_distorted_capture_records_the_undistorted_K(room, tmp_path):
+    from mvsa_splat.captures import load_capture, undistorted_K
+
+    distorted = tmp_path / "distorted"
+    distorted.mkdir()
+    (distorted / "images").symlink_to(room / "images")
+    meta = json.loads((room / "transforms.json").read_text())
+    meta.update(camera_model="OPENCV", k1=0.05, k2=-0.01, p1=0.001, p2=0.0)
+    meta.pop("ply_file_path", None)
+    (distorted / "transforms.json").write_text(json.dumps(meta))
+    _precompute("--data", distorted, *FAST, "--frames", "0:2")
+    index = json.loads((distorted / "mvsa" / pio.INDEX_NAME).read_text())
+    frame = load_capture(distorted).frames[0]
+    entry = index["frames"][frame.stem]
+    assert entry["undistorted"] is True
+    np.testing.assert_allclose(entry["K"], undistorted_K(frame), rtol=1e-9)
+    assert not np.allclose(entry["K"], frame.K)
+    assert "undistorted K" in index["conventions"]["K"]
+    assert np.load(pio.map_path(distorted / "mvsa", "depth", frame.stem)).shape == (120, 160)
