@@ -258,3 +258,16 @@ def test_unsupported_arguments_raise_clear_errors(kwargs, message):
         rasterization(*params, view, K, W, H, **kwargs)
     with pytest.raises(RasterizationError, match=r"opacities \(19,\)"):
         rasterization(params[0], params[1], params[2], params[3][:19], params[4], view, K, W, H)
+
+
+def test_get_rasterization_picks_ours_without_a_working_gsplat_cuda():
+    from mvsa_splat.raster_select import get_rasterization, gsplat_cuda_works
+
+    assert get_rasterization("cpu") is rasterization
+    assert get_rasterization(torch.device("cpu")) is rasterization
+    if not gsplat_cuda_works():
+        assert get_rasterization("cuda") is rasterization
+    else:
+        import gsplat
+
+        assert get_rasterization("cuda:0") is gsplat.rasterization
