@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/bench_synth.py [--views 100] [--width 640] [--height 480] [--scenes room objects outdoor]
 
 Prints, per scene, the ray-cast + shading time, the total wall time (including PNG/npy writing, the
-sparse points, the mesh and both capture files, excluding Python imports) and the true depth range.
+sparse points, the mesh and both capture files, excluding Python imports), the process CPU time (the
+figure to trust on a shared machine: wall time grows with the load average) and the true depth range.
 """
 
 from __future__ import annotations
@@ -34,12 +35,14 @@ def main() -> None:
     base = args.keep or Path(tempfile.mkdtemp(prefix="bench_synth_"))
     try:
         for scene in args.scenes:
+            cpu = time.process_time()
             result = synthesize_capture(base / scene, scene=scene, views=args.views, width=args.width,
                                         height=args.height, overwrite=True)
+            cpu = time.process_time() - cpu
             lo, hi = result.depth_range
             print(f"{scene:8s} {args.views} views {args.width}x{args.height}: render {result.render_seconds:5.1f} s, "
-                  f"total {result.total_seconds:5.1f} s ({1000 * result.total_seconds / args.views:.0f} ms/view), "
-                  f"true depth {lo:.3g}-{hi:.3g}")
+                  f"total {result.total_seconds:5.1f} s wall ({1000 * result.total_seconds / args.views:.0f} ms/view), "
+                  f"{cpu:5.1f} s CPU, load average {os.getloadavg()[0]:.1f}; true depth {lo:.3g}-{hi:.3g}")
     finally:
         if args.keep is None:
             shutil.rmtree(base, ignore_errors=True)

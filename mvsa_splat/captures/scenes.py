@@ -276,7 +276,8 @@ def objects_scene(rng: np.random.Generator) -> Scene:
 def outdoor_scene(rng: np.random.Generator) -> Scene:
     """A street between buildings with far towers, trees and cars; walk along it; depth ~2-200 m; sky."""
     b = SceneBuilder()
-    b.quad([-40, -5, 0], [230, -5, 0], [230, 5, 0], [-40, 5, 0], b.material("asphalt", 3.0))
+    # one ground plane under road, sidewalks and buildings: rays slipping through an edge still land on it
+    b.quad([-60, -60, 0], [260, -60, 0], [260, 60, 0], [-60, 60, 0], b.material("asphalt", 3.0))
     for side in (1.0, -1.0):
         y0, y1 = 5.0 * side, 8.0 * side
         b.box([95, (y0 + y1) / 2, 0.075], [270, 3.0, 0.15], b.material("brick", 1.0), skip=("-z",))

@@ -249,8 +249,13 @@ class SynthResult:
     root: Path
     capture: Capture
     render_seconds: float
+    """Ray casting + shading."""
     total_seconds: float
+    """Everything after the imports: scene, rendering, writing every file."""
     depth_range: tuple[float, float]
+    """True depth range over all views (capture units)."""
+    import_seconds: float = 0.0
+    """Importing open3d (not included in total_seconds)."""
 
 
 def synthesize_capture(
@@ -275,6 +280,10 @@ def synthesize_capture(
     the translation noise in scene units before scaling (rotation std = pose_noise / typical scene
     depth, in radians) added to the *written* poses only; everything is deterministic for a `seed`.
     """
+    tick = time.perf_counter()
+    import open3d  # noqa: F401  - seconds on a loaded machine; timed apart from the rendering
+
+    import_seconds = time.perf_counter() - tick
     start = time.perf_counter()
     out = Path(out)
     if views < 1 or width < 8 or height < 8 or scale <= 0 or pose_noise < 0:
@@ -348,4 +357,4 @@ def synthesize_capture(
     capture.ground_truth = read_ground_truth(out)
     return SynthResult(root=out, capture=capture, render_seconds=render_seconds,
                        total_seconds=time.perf_counter() - start,
-                       depth_range=(depth_min * scale, depth_max * scale))
+                       depth_range=(depth_min * scale, depth_max * scale), import_seconds=import_seconds)

@@ -55,7 +55,8 @@ def main(argv: list[str] | None = None, prog: str = "mvsa_splat synth") -> None:
     print(
         f"wrote {len(result.capture)} views {config.width}x{config.height} of '{config.scene}' to {result.root}: "
         f"render {result.render_seconds:.1f} s, total {result.total_seconds:.1f} s "
-        f"({result.total_seconds / len(result.capture) * 1000:.0f} ms/view); true depth {lo:.3g}-{hi:.3g} units"
+        f"({result.total_seconds / len(result.capture) * 1000:.0f} ms/view; + {result.import_seconds:.1f} s imports); "
+        f"true depth {lo:.3g}-{hi:.3g} units"
     )
 
 
