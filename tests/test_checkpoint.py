@@ -215,6 +215,7 @@ def test_unknown_callables_become_inert_records(tmp_path):
     assert info.options == {"hook": str(marker)}  # the recorded argument, nothing more
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit:FutureWarning")
 def test_wrong_files_get_named_errors(tmp_path):
     with pytest.raises(CheckpointNotFoundError, match="does not exist") as missing:
         read_checkpoint(tmp_path / "nope.ckpt")
