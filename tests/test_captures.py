@@ -144,6 +144,31 @@ def test_nerfstudio_dataparser_accepts_the_capture_as_we_read_it(room):
     assert outputs.metadata["depth_filenames"] is None  # true depth is not nerfstudio sensor depth
 
 
+def test_transforms_json_path_reads_like_its_directory(room):
+    np.testing.assert_allclose(load_capture(room / "transforms.json").world_T_cams(), load_capture(room).world_T_cams())
+
+
+@pytest.mark.parametrize("model,distortion", [
+    ("OPENCV", [-0.12, 0.03, 0.0, 0.0, 0.001, -0.002]),
+    ("OPENCV_FISHEYE", [0.04, -0.01, 0.002, -0.0005, 0.0, 0.0]),
+])
+def test_distorted_cameras_round_trip_through_both_formats(model, distortion, tmp_path):
+    root = _tiny_capture(tmp_path / "cap")
+    original = load_capture(root)
+    original.frames = [f.replace(camera_model=model, distortion=np.array(distortion)) for f in original.frames]
+    write_nerfstudio_capture(original)
+    ns = load_capture(root)
+    write_colmap_capture(ns, root / "sparse" / "0", binary=True)
+    (root / "transforms.json").unlink()
+    colmap = load_capture(root)
+    for capture in (ns, colmap):
+        assert [f.camera_model for f in capture.frames] == [model, model] and capture.is_distorted
+        np.testing.assert_allclose(capture.frames[0].distortion, distortion, atol=1e-12)
+        np.testing.assert_allclose(capture.world_T_cams(), original.world_T_cams(), atol=1e-6)
+        np.testing.assert_allclose(capture.Ks(), original.Ks(), atol=1e-12)
+    assert colmap.undistortion_info()["distorted"]
+
+
 # ----------------------------------------------------------------------------- ground truth
 
 

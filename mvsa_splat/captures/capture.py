@@ -83,7 +83,7 @@ def check_pose(world_T_cam: np.ndarray, where: str, tol: float = 1e-3) -> np.nda
     return pose
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Frame:
     """One image of a capture with its camera (see the module docstring for conventions)."""
 
@@ -139,7 +139,7 @@ class Frame:
         return dataclasses.replace(self, **changes)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class GroundTruth:
     """True geometry of a synthetic (or otherwise measured) capture, described by ground_truth.json."""
 
