@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import tyro
 
@@ -13,7 +13,7 @@ import tyro
 class SynthConfig:
     """Render a synthetic capture that `ns-train splatfacto --data OUT` can train on, plus ground truth."""
 
-    out: tyro.conf.Positional[Path]
+    out: Annotated[tyro.conf.Positional[Path], tyro.conf.arg(metavar="OUT")]
     """Output capture directory."""
     scene: Literal["room", "objects", "outdoor"] = "room"
     """room: indoor box with furniture (depth 0.5-6); objects: objects on a table (0.3-2); outdoor: street (2-200, sky)."""
