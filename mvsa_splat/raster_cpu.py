@@ -2,17 +2,25 @@
 
 `rasterization(...)` has the signature and the returns of `gsplat.rasterization` (gsplat 1.4.0)
 for pinhole cameras, so Splatfacto and gsplat's densification strategies run on it unchanged:
-SH or N-D colour features, render modes RGB / D / ED / RGB+D / RGB+ED, backgrounds, classic and
-antialiased opacity, eps2d blur, radius clipping, near/far culling, packed and unpacked `meta`,
-and `meta["means2d"].absgrad` when `absgrad=True`.
+SH or N-D colour features (extra channels such as normals render in the same call), render
+modes RGB / D / ED / RGB+D / RGB+ED, backgrounds, classic and antialiased opacity, eps2d blur,
+radius clipping, near/far culling, packed and unpacked `meta` (radii, means2d, depths, conics,
+opacities, tile_width/height, tiles_per_gauss, width, height, tile_size, n_cameras, camera_ids,
+gaussian_ids), and `meta["means2d"].absgrad` (per-pixel absolute gradients) when `absgrad=True`.
 
 Semantics follow gsplat's CUDA kernels: each Gaussian is composited into every pixel of every
 16x16 tile its 3-sigma box touches, front to back by depth; alpha = min(0.999, o * exp(-sigma)),
-alphas below 1/255 skipped, a pixel stops before the Gaussian that would take its transmittance
-to <= 1e-4. The tiles are composited in batches, vectorised over pixels and over chunks of each
-tile's depth-sorted list; a tile leaves the batch as soon as all its pixels have stopped.
-Gradients come from autograd. `rasterize_dense_reference` composites every Gaussian against
-every pixel with the same rules (no binning, no chunking, no early exit): the test oracle.
+alphas <= 1/255 skipped, and a pixel stops before the Gaussian that would take its
+transmittance to <= 1e-4. Tiles are composited in batches, vectorised over their pixels and
+over chunks of their depth-sorted lists; a tile leaves once all its pixels have stopped. The
+compositing has a hand-written backward (recomputing each chunk, walking back to front); the
+projection and SH stages use autograd. `rasterize_dense_reference` composites every Gaussian
+against every pixel with the same rules but plain autograd: the test oracle.
+
+Differences from gsplat: `packed` defaults to False; `channel_chunk` is accepted and unused;
+meta has no isect_ids / flatten_ids / isect_offsets; gsplat's skip of sigma < 0 (reached only
+by rounding at a Gaussian's centre) is not reproduced; distributed, sparse_grad and
+non-pinhole cameras raise `RasterizationError`.
 """
 
 from __future__ import annotations
@@ -70,6 +78,8 @@ def _front_to_back(alpha: Tensor, t_in: Tensor, t_raw_in: Tensor) -> Tuple[Tenso
     product up to and including it stays > T_MIN, exactly gsplat's per-pixel sequential rule.
     Returns (weights, transmittance after, raw transmittance after).
     """
+    if alpha.shape[-1] == 0:
+        return alpha, t_in, t_raw_in
     with torch.no_grad():
         raw = t_raw_in[..., None] * torch.cumprod(1.0 - alpha, dim=-1)
         used = raw > T_MIN
@@ -142,7 +152,9 @@ def _chunk_alphas(plan: _TilePlan, a: Tensor, ids: Tensor, means2d: Tensor, coni
     torch.threshold_(alpha.clamp_max_(ALPHA_MAX), ALPHA_MIN, 0.0)
     trans = torch.cumprod(torch.rsub(alpha, 1.0), dim=-1)
     raw_out = t_raw_in * trans[..., -1]
-    if bool((raw_out <= T_MIN).any()):  # some pixels stop in this chunk: drop what follows
+    # Pixels that stop in (or stopped before) this chunk drop what follows. Off-image pixels
+    # (t_raw 0) are skipped here: their outputs are cropped and they get no gradient.
+    if bool(((raw_out <= T_MIN) & (t_raw_in > 0)).any()):
         used = torch.relu_(trans * t_raw_in[..., None] - T_MIN).sign_()
         alpha.mul_(used)
         trans = torch.cumprod(torch.rsub(alpha, 1.0), dim=-1)
@@ -236,7 +248,7 @@ class _TileComposite(torch.autograd.Function):
 
 def _composite_tiles(
     s: Splats, n_cameras: int, width: int, height: int, tile_size: int,
-    abs_sink: Optional[Tensor] = None, chunk: int = 64, tile_batch: int = 256,
+    abs_sink: Optional[Tensor] = None, chunk: int = 32, tile_batch: int = 256,
 ) -> Tuple[Tensor, Tensor]:
     """Tile compositor -> (colours [C, H, W, D], alphas [C, H, W, 1]), background not applied."""
     tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
@@ -419,9 +431,9 @@ def _render(
 
 def rasterization(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor,
                   viewmats: Tensor, Ks: Tensor, width: int, height: int, **kwargs) -> Tuple[Tensor, Tensor, Dict]:
-    """`gsplat.rasterization` on the CPU (tile-based). Same arguments, defaults and returns,
-    except `packed` defaults to False; `channel_chunk` is accepted and unused (all channels are
-    composited together). Unsupported: distributed, sparse_grad, non-pinhole cameras.
+    """`gsplat.rasterization` on the CPU (tile-based); keyword arguments as gsplat's (near_plane,
+    far_plane, radius_clip, eps2d, sh_degree, packed=False, tile_size, backgrounds, render_mode,
+    absgrad, rasterize_mode, covars, ...; see the module docstring for the differences).
 
     Returns (render_colors [C, H, W, X], render_alphas [C, H, W, 1], meta) as gsplat does.
     """

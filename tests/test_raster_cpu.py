@@ -11,8 +11,16 @@ from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_cova
 from mvsa_splat.raster_cpu import RasterizationError, rasterization, rasterize_dense_reference
 from mvsa_splat.raster_cpu_project import project_gaussians, sh_colors
 
-torch.set_num_threads(min(2, torch.get_num_threads()))
 W, H, F = 64, 48, 55.0
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Small batched matmuls are far slower with 2 threads on this shared 2-core machine."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 def _camera(dtype, C=1):
