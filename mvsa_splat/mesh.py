@@ -92,6 +92,32 @@ def capture_from_ns(
     return opengl_to_opencv_pose(c2w_capture_opengl)
 
 
+def file_frame_map(data: Path, dataparser_transform: np.ndarray, dataparser_scale: float) -> tuple[np.ndarray, float]:
+    """The dataparser map from the frame of the poses *in transforms.json* (the capture's frame).
+
+    nerfstudio reports ``dataparser_transform`` / ``dataparser_scale`` from the *original* data frame:
+    it composes the file's ``applied_transform`` (assumed for a ``colmap/sparse/0`` capture without
+    one, as nerfstudio does) and multiplies in ``applied_scale``. The poses in the file are already
+    in the applied frame, so both are taken out again here.
+    """
+    transform = np.eye(4)
+    transform[:3, :] = np.asarray(dataparser_transform, dtype=np.float64)[:3, :]
+    scale = float(dataparser_scale)
+    meta_path = data if data.suffix == ".json" else data / "transforms.json"
+    if not meta_path.is_file():
+        return transform[:3], scale
+    meta = json.loads(meta_path.read_text())
+    applied = meta.get("applied_transform")
+    if applied is None and (meta_path.parent / "colmap" / "sparse" / "0").exists():
+        applied = [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, -1, 0]]
+    if applied is not None:
+        applied_4x4 = np.eye(4)
+        applied_4x4[:3, :] = np.asarray(applied, dtype=np.float64)[:3, :]
+        transform = transform @ np.linalg.inv(applied_4x4)
+    scale /= float(meta.get("applied_scale", 1.0))
+    return transform[:3], scale
+
+
 def _rendered_views(config_path: Path, every: int, min_alpha: float, info: dict) -> Iterator[DepthView]:
     """Render the training views of a trained model, as views in the capture's frame and units."""
     import torch
@@ -105,8 +131,8 @@ def _rendered_views(config_path: Path, every: int, min_alpha: float, info: dict)
     except KeyError as err:
         raise MeshError(f"{config_path}: unknown method {err}; is the mvsa-splat plugin installed (pip install -e .)?") from err
     outputs = pipeline.datamanager.train_dataparser_outputs
-    transform = outputs.dataparser_transform.cpu().numpy()
-    scale = float(outputs.dataparser_scale)
+    data = Path(pipeline.datamanager.config.dataparser.data)
+    transform, scale = file_frame_map(data, outputs.dataparser_transform.cpu().numpy(), float(outputs.dataparser_scale))
     info.update(
         checkpoint=str(checkpoint), step=int(step), dataparser_transform=transform.tolist(), dataparser_scale=scale,
         undone="poses mapped back with the inverse dataparser transform, depths divided by the dataparser scale",

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+
 import numpy as np
 import pytest
 
 from mvsa_splat.captures import load_capture, synthesize_capture
-from mvsa_splat.mesh import MeshConfig, MeshError, capture_from_ns, parse_every, run
+from mvsa_splat.mesh import MeshConfig, MeshError, capture_from_ns, file_frame_map, parse_every, run
 
 
 @pytest.fixture(scope="module")
@@ -16,16 +19,25 @@ def scaled_capture(tmp_path_factory):
     return root
 
 
-def test_nerfstudio_cameras_map_back_to_capture_poses(scaled_capture):
+@pytest.mark.parametrize("applied", [False, True])
+def test_nerfstudio_cameras_map_back_to_capture_poses(scaled_capture, tmp_path, applied):
     from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
 
-    capture = load_capture(scaled_capture)
-    parser = NerfstudioDataParserConfig(data=scaled_capture, eval_mode="all").setup()
+    data = scaled_capture
+    if applied:
+        # a capture whose transforms.json records that its poses were already transformed and scaled
+        data = tmp_path / "applied"
+        shutil.copytree(scaled_capture, data)
+        meta = json.loads((data / "transforms.json").read_text())
+        meta["applied_transform"] = [[0, 0, 1, 0.5], [1, 0, 0, -2.0], [0, 1, 0, 1.0]]
+        meta["applied_scale"] = 3.0
+        (data / "transforms.json").write_text(json.dumps(meta))
+    capture = load_capture(data)
+    parser = NerfstudioDataParserConfig(data=data, eval_mode="all").setup()
     outputs = parser.get_dataparser_outputs("train")
     # the dataparser really moved and scaled the poses, so the test exercises the inverse
     assert abs(float(outputs.dataparser_scale) - 1.0) > 1e-3
-    transform = outputs.dataparser_transform.numpy()
-    scale = float(outputs.dataparser_scale)
+    transform, scale = file_frame_map(data, outputs.dataparser_transform.numpy(), float(outputs.dataparser_scale))
     by_name = {f.image_path.name: f for f in capture.frames}
     for i, path in enumerate(outputs.image_filenames):
         expected = by_name[path.name].world_T_cam
