@@ -26,6 +26,8 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
+if str(REPO) not in sys.path:  # run from a checkout: import this repository's packages
+    sys.path.insert(0, str(REPO))
 
 
 def _rss_bytes() -> int:
@@ -107,6 +109,7 @@ def child(spec: dict) -> dict:
         "depth_s": summary.seconds["depth"],
         "total_s": summary.seconds["total"],
         "depth_fps": summary.frames / summary.seconds["depth"],
+        "depth_cpu_s": summary.seconds["depth_cpu"],
         "total_fps": summary.frames / summary.seconds["total"],
         "build_s": build_s,
         "rss_before_gb": rss_before / 2**30,
@@ -199,17 +202,19 @@ def main() -> None:
 
     print(f"\n## precompute, {base['frames']} frames of a {args.views}-view {args.width}x{args.height} room, "
           f"model input budget {args.resolution}, {args.num_sources} sources, {args.device}, {args.threads} threads")
-    print("| config | cache | depth frames/s | run frames/s | peak RSS GB | abs-rel (confident) |")
-    print("|---|---|---|---|---|---|")
+    print("| config | cache | depth frames/s | run frames/s | depth CPU s/frame | peak RSS GB | abs-rel (confident) |")
+    print("|---|---|---|---|---|---|---|")
     for name, cache_mb, r in runs:
         acc = f"{r['abs_rel_median']:.4f} ({r['abs_rel_confident_median']:.4f})" if "abs_rel_median" in r else "-"
         print(f"| {name} | {'on' if cache_mb else 'off'} | {r['depth_fps']:.3f} | {r['total_fps']:.3f} | "
-              f"{r['peak_rss_gb']:.2f} | {acc} |")
+              f"{r['depth_cpu_s'] / r['frames']:.2f} | {r['peak_rss_gb']:.2f} | {acc} |")
     by_key = {(n, c): r for n, c, r in runs}
     for name in args.no_cache_for.split(","):
         if (name, 2048) in by_key and (name, 0) in by_key:
-            gain = by_key[(name, 0)]["depth_s"] / by_key[(name, 2048)]["depth_s"]
-            print(f"feature cache gain, {name}: depth phase {gain:.2f}x faster with the cache")
+            off, on = by_key[(name, 0)], by_key[(name, 2048)]
+            print(f"feature cache gain, {name}: depth phase {off['depth_s'] / on['depth_s']:.2f}x faster (wall), "
+                  f"{off['depth_cpu_s'] / on['depth_cpu_s']:.2f}x less CPU time with the cache "
+                  f"(CPU time is the steadier figure on a shared machine)")
 
     if args.aspect:
         wide_w, wide_h = (int(v) for v in args.aspect_capture.split("x"))

@@ -256,13 +256,14 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         mine = dist_utils.shard(selected, rank)
         summary = PrecomputeSummary(output=output, index_path=output / pio.INDEX_NAME, frames=len(selected))
         try:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             summary.depth_computed, summary.depth_skipped = phase_depth(ctx, mine)
-            summary.seconds["depth"] = round(time.perf_counter() - t0, 3)
+            summary.seconds.update(depth=round(time.perf_counter() - t0, 3), depth_cpu=round(time.process_time() - c0, 3))
             dist_utils.barrier(rank)  # the second phase reads every rank's depths
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             summary.confidence_computed, summary.confidence_skipped = phase_confidence(ctx, mine)
-            summary.seconds["confidence"] = round(time.perf_counter() - t0, 3)
+            summary.seconds.update(confidence=round(time.perf_counter() - t0, 3),
+                                   confidence_cpu=round(time.process_time() - c0, 3))
             dist_utils.barrier(rank)
         except KeyboardInterrupt:
             ctx.save_shard()
@@ -383,7 +384,7 @@ class RunContext:
 
     def save_shard(self) -> None:
         shard = dict(self.header, rank=self.rank.rank, world_size=self.rank.world_size, frames=self.entries)
-        pio.atomic_write_json(pio.shard_path(self.output, self.rank.rank), shard)
+        pio.atomic_write_json(pio.shard_path(self.output, self.rank.rank), shard, compact=True)  # after every frame
 
     def write_merged_index(self, summary: PrecomputeSummary, interrupted: bool = False) -> None:
         entries = self.known_entries()

@@ -463,3 +463,45 @@ def test_distorted_capture_records_the_undistorted_K(room, tmp_path):
     assert not np.allclose(entry["K"], frame.K)
     assert "undistorted K" in index["conventions"]["K"]
     assert np.load(pio.map_path(distorted / "mvsa", "depth", frame.stem)).shape == (120, 160)
+
+
+def _worker_pid(parent: int, rank: int) -> int | None:
+    """Pid of torchrun's worker process with RANK=rank (Linux /proc)."""
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if ppid == parent and f"RANK={rank}".encode() in (proc / "environ").read_bytes().split(b"\0"):
+                return int(proc.name)
+        except (OSError, IndexError, ValueError):
+            continue
+    return None
+
+
+def test_restart_after_a_killed_rank_redoes_only_unfinished_frames(room, tmp_path):
+    output = tmp_path / "ranks"
+    args = ["-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvsa_splat",
+            "precompute", "--data", str(room), "--output", str(output), *FAST, "--frames", "0:6"]
+    proc = _run_cli(args)
+    shard1 = pio.shard_path(output, 1)
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline:
+        if shard1.exists() and json.loads(shard1.read_text())["frames"]:
+            break
+        time.sleep(0.05)
+    victim = _worker_pid(proc.pid, 1)
+    assert victim is not None
+    os.kill(victim, signal.SIGKILL)
+    proc.communicate(timeout=120)
+    assert proc.returncode != 0
+    finished = {stem: pio.map_path(output, "depth", stem).stat().st_mtime_ns
+                for _, index in pio.read_all_indices(output) for stem in index["frames"]}
+    assert 1 <= len(finished) < 6 and not (output / pio.INDEX_NAME).exists()
+    proc = _run_cli(args)
+    log, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, log[-3000:]
+    index = json.loads((output / pio.INDEX_NAME).read_text())
+    assert len(index["frames"]) == 6 and all(e["status"] == "done" for e in index["frames"].values())
+    for stem, mtime in finished.items():  # finished frames were not computed again
+        assert pio.map_path(output, "depth", stem).stat().st_mtime_ns == mtime
