@@ -41,6 +41,7 @@ from mvsa_splat.precompute_phases import phase_depth, phase_confidence
 
 PIPELINE_VERSION = "mvsa-precompute/1"
 SIZE_MULTIPLE = 32
+DEFAULT_RESOLUTION = {"mvsa": "640x480", "planesweep": "320x240"}
 ASPECT_RULE = ("H a multiple of 32, W the multiple of 32 nearest to H x capture aspect, the largest such "
                "size within the pixel budget")
 
@@ -69,8 +70,9 @@ class PrecomputeConfig:
     """mvsa: the network from --checkpoint; planesweep: the weights-free classical plane sweep."""
     output: Optional[Path] = None
     """Output folder; default CAPTURE/mvsa."""
-    resolution: str = "640x480"
-    """Model input size WxH; with --keep-aspect only its pixel count is used (the budget)."""
+    resolution: Optional[str] = None
+    """Model input size WxH; with --keep-aspect only its pixel count is used (the budget). Default: 640x480 (the
+    official MVSA size) for mvsa, 320x240 for planesweep (its cost grows with the pixels, its accuracy little)."""
     max_pixels: Optional[int] = None
     """Pixel budget of the model input (overrides the area of --resolution)."""
     keep_aspect: bool = True
@@ -87,7 +89,8 @@ class PrecomputeConfig:
     frames: str = "all"
     """Frames to process: all, A:B[:S] (slice of the capture's frame order), every:K, or a comma list of indices/stems."""
     overwrite: bool = False
-    """Discard earlier outputs in the output folder (needed when a setting changed)."""
+    """Discard earlier outputs in the output folder and recompute; needed when a setting the maps depend on
+    changed (model, checkpoint, resolution, sources, precision, thresholds; not --frames/--device/--batch-size)."""
     confidence_rel_depth: float = 0.03
     """A source view agrees when the round-trip depth differs by at most this fraction."""
     confidence_reproj_px: float = 1.5
@@ -240,7 +243,7 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         poses = np.stack([np.asarray(f.world_T_cam, dtype=np.float64) for f in frames])  # [N, 4, 4]
         selected = parse_frames(config.frames, stems)
         output = output_dir(config)
-        resolution_hw = model_resolution((frames[0].width, frames[0].height), config.resolution,
+        resolution_hw = model_resolution((frames[0].width, frames[0].height), budget_text(config),
                                          config.max_pixels, config.keep_aspect)
         cache = FeatureCache(config.cache_mb * 2**20)
         estimator = build_estimator(config.model, config.checkpoint, resolution_hw,
@@ -278,6 +281,12 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         return summary
     finally:
         dist_utils.teardown(rank)
+
+
+def budget_text(config: PrecomputeConfig) -> str:
+    if config.resolution:
+        return config.resolution
+    return DEFAULT_RESOLUTION["planesweep" if config.model == "planesweep" else "mvsa"]
 
 
 def output_dir(config: PrecomputeConfig) -> Path:
@@ -328,7 +337,7 @@ def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator) ->
         "settings": settings,
         "settings_hash": digest,
         "model": {"kind": estimator.kind, "checkpoint": estimator.checkpoint},
-        "resolution": {"model_hw": settings["model_resolution_hw"], "budget": config.max_pixels or config.resolution,
+        "resolution": {"model_hw": settings["model_resolution_hw"], "budget": config.max_pixels or budget_text(config),
                        "keep_aspect": config.keep_aspect, "rule": ASPECT_RULE if config.keep_aspect else "as given"},
         "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
         "conventions": CONVENTIONS,

@@ -297,6 +297,7 @@ def test_missing_checkpoint_says_where_to_get_it(room, capsys, monkeypatch):
     assert "nope.ckpt does not exist" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_scaled_poses_scale_depths(room, room_run, tmp_path):
     output, _, _ = room_run
     scaled = _synth(tmp_path / "scaled", scale=37.0)
@@ -322,6 +323,7 @@ def _run_cli(args: list[str], **kwargs) -> subprocess.Popen:
                             stderr=subprocess.STDOUT, text=True, **kwargs)
 
 
+@pytest.mark.slow
 def test_two_process_torchrun_matches_one_process(room, room_run, tmp_path):
     """Two gloo ranks, two reference frames per forward: the same files as one process, one frame."""
     output, _, _ = room_run
@@ -344,6 +346,7 @@ def test_two_process_torchrun_matches_one_process(room, room_run, tmp_path):
             np.testing.assert_allclose(other.astype(np.float32), maps.astype(np.float32), rtol=1e-4, atol=1e-3)
 
 
+@pytest.mark.slow
 def test_killed_run_leaves_no_partial_file_and_resumes(room, tmp_path):
     output = tmp_path / "killed"
     proc = _run_cli(["-m", "mvsa_splat", "precompute", "--data", str(room), "--output", str(output), *FAST,
@@ -385,6 +388,7 @@ def _parity_fill_module():
     return module
 
 
+@pytest.mark.slow
 def test_hero_with_parity_weights_end_to_end(tmp_path):
     import mvsa
     from mvsa.checkpoint import save_model
@@ -426,6 +430,7 @@ def test_hero_with_parity_weights_end_to_end(tmp_path):
         checkpoint.unlink(missing_ok=True)
 
 
+@pytest.mark.slow
 def test_ctrl_c_keeps_finished_frames_and_saves_the_index(room, tmp_path):
     output = tmp_path / "interrupted"
     proc = _run_cli(["-m", "mvsa_splat", "precompute", "--data", str(room), "--output", str(output), *FAST,
@@ -479,6 +484,7 @@ def _worker_pid(parent: int, rank: int) -> int | None:
     return None
 
 
+@pytest.mark.slow
 def test_restart_after_a_killed_rank_redoes_only_unfinished_frames(room, tmp_path):
     output = tmp_path / "ranks"
     args = ["-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvsa_splat",
