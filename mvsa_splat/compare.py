@@ -36,8 +36,6 @@ settings, units, per-mesh sample counts and alignments), ``report.md`` / ``repor
 
 from __future__ import annotations
 
-import json
-import os
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -48,6 +46,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from mvsa.atomic_io import atomic_write_json
 from mvsa_splat.mesh_render import PinholeView
 
 METRIC_NAMES = ("accuracy", "completion", "chamfer", "precision", "recall", "fscore", "normal_consistency")
@@ -413,9 +412,7 @@ def metrics_dict(results: Sequence[MeshComparison]) -> dict[str, dict[str, float
 
 
 def write_json(path: Path, payload: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=2) + "\n")
-    os.replace(tmp, path)
+    atomic_write_json(path, payload, indent=2)
 
 
 def print_table(results: Sequence[MeshComparison], threshold: float) -> None:

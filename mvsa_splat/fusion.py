@@ -22,14 +22,14 @@ scaling a scene by s scales every default by s.
 from __future__ import annotations
 
 import itertools
-import json
-import os
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+
+from mvsa.atomic_io import atomic_path, atomic_write_json
 
 PAPER_VOXEL_M = 0.04
 PAPER_MAX_DEPTH_M = 3.5
@@ -324,16 +324,11 @@ def poisson_from_depths(
 def write_mesh(mesh: o3d.geometry.TriangleMesh, path: str | Path, metadata: dict | None = None) -> Path:
     """Write a mesh atomically (temp + rename); ``metadata`` goes to ``<path>.json`` beside it."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    if not o3d.io.write_triangle_mesh(str(tmp), mesh):
-        raise OSError(f"{path}: could not write the mesh (unsupported extension {path.suffix!r}?)")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:  # open3d picks the format from the temporary's suffix
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh):
+            raise OSError(f"{path}: could not write the mesh (unsupported extension {path.suffix!r}?)")
     if metadata is not None:
-        sidecar = path.with_name(path.name + ".json")
-        tmp_json = sidecar.with_name(f".{sidecar.name}.tmp{os.getpid()}")
-        tmp_json.write_text(json.dumps(metadata, indent=2, default=str) + "\n")
-        os.replace(tmp_json, sidecar)
+        atomic_write_json(path.with_name(path.name + ".json"), metadata, indent=2, default=str)
     return path
 
 

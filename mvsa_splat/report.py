@@ -13,7 +13,6 @@ evaluated mesh (completion side). Back faces are culled so that rooms show their
 from __future__ import annotations
 
 import html
-import os
 import re
 from collections.abc import Sequence
 from dataclasses import asdict
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from mvsa.atomic_io import atomic_path, atomic_write_text
 from mvsa_splat.mesh_render import PinholeView, orbit_views, render_mesh
 
 ERROR_CMAP = "viridis"
@@ -52,9 +52,8 @@ def safe_name(label: str) -> str:
 def _save_png(path: Path, image: np.ndarray) -> None:
     from PIL import Image
 
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
-    Image.fromarray(image).save(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        Image.fromarray(image).save(tmp, format="PNG")
 
 
 def _grid(rows: list[list[np.ndarray]], gap: int = 4) -> np.ndarray:
@@ -88,9 +87,8 @@ def plot_fscore_curves(results: Sequence, threshold: float, path: Path) -> None:
     axes.grid(alpha=0.3)
     axes.legend(loc="lower right")
     figure.tight_layout()
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
-    figure.savefig(tmp, format="png")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png")
 
 
 def plot_colorbar(clamp: float, path: Path) -> None:
@@ -105,9 +103,8 @@ def plot_colorbar(clamp: float, path: Path) -> None:
     axes = figure.add_axes([0.05, 0.55, 0.9, 0.3])
     bar = ColorbarBase(axes, cmap=colormaps[ERROR_CMAP], norm=Normalize(0.0, clamp), orientation="horizontal")
     bar.set_label(f"distance (capture units), clamped at {clamp:g}")
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
-    figure.savefig(tmp, format="png")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png")
 
 
 def _scene(mesh: o3d.geometry.TriangleMesh) -> o3d.t.geometry.RaycastingScene:
@@ -205,7 +202,7 @@ def write_report(report_dir: Path, results: Sequence, settings: dict, renders: d
         md += ["## Error renderings", "", pictures_note, "", "![colour bar](renders/colorbar.png)", ""]
         for label, path in renders.items():
             md += [f"### {label}", "", f"![{label}]({path})", ""]
-    _write_text(report_dir / "report.md", "\n".join(md))
+    atomic_write_text(report_dir / "report.md", "\n".join(md))
 
     e = html.escape
     head = "".join(f"<th>{e(h)}</th>" for h in ["mesh", *METRIC_HEADERS.values()])
@@ -228,10 +225,5 @@ def write_report(report_dir: Path, results: Sequence, settings: dict, renders: d
         parts += [f"<h2>Error renderings</h2><p>{e(pictures_note)}</p><img src='renders/colorbar.png' alt='colour bar'>"]
         parts += [f"<h3>{e(label)}</h3><img src='{e(path)}' alt='{e(label)}'>" for label, path in renders.items()]
     parts.append("</body></html>\n")
-    _write_text(report_dir / "report.html", "\n".join(parts))
+    atomic_write_text(report_dir / "report.html", "\n".join(parts))
 
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)

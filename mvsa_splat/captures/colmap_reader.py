@@ -9,11 +9,12 @@ COLMAP already uses the OpenCV camera frame and +0.5 pixel centres.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from mvsa.atomic_io import atomic_path
 
 from .capture import Capture, CaptureError, CaptureFileNotFoundError, Frame, check_pose, intrinsics_matrix
 from .ground_truth import read_ground_truth
@@ -209,8 +210,6 @@ def write_colmap_capture(
         "points3D": (cpu.write_points3D_binary if binary else cpu.write_points3D_text, points),
     }
     for name, (writer, content) in writers.items():
-        final = model_dir / f"{name}{ext}"
-        tmp = model_dir / f".{name}{ext}.tmp"
-        writer(content, str(tmp))
-        os.replace(tmp, final)
+        with atomic_path(model_dir / f"{name}{ext}") as tmp:
+            writer(content, str(tmp))
     return model_dir

@@ -8,12 +8,13 @@ depth is not.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+# atomic_save_npy is re-exported: synth, middlebury and mvsa_splat.data import both from here.
+from mvsa.atomic_io import atomic_save_npy, atomic_write_text  # noqa: F401
 
 from .capture import CaptureError, GroundTruth
 
@@ -28,34 +29,6 @@ CONVENTIONS = {
     "normals": "float16 [H, W, 3] unit vectors in the OpenCV camera frame facing the camera (n . view_dir <= 0), 0 = invalid",
     "mesh": "triangle mesh in capture units, in the world frame of the poses",
 }
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write text to `path` through a temporary file in the same directory and os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def atomic_save_npy(path: Path, array: np.ndarray) -> None:
-    """np.save through a temporary file and os.replace."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".npy.tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            np.save(handle, array)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_ground_truth_json(root: Path, info: dict[str, Any]) -> Path:
