@@ -27,9 +27,6 @@ import numpy as np
 
 CAMERA_MODELS = ("PINHOLE", "OPENCV", "OPENCV_FISHEYE")
 
-# OpenCV camera frame <-> OpenGL camera frame (x right, y up, z back): flip the y and z axes.
-_FLIP_YZ = np.diag([1.0, -1.0, -1.0, 1.0])
-
 
 class CaptureError(ValueError):
     """A capture on disk cannot be read; the message names the file/frame and the fix."""
@@ -40,17 +37,21 @@ class CaptureFileNotFoundError(CaptureError, FileNotFoundError):
 
 
 def opencv_to_opengl_c2w(world_T_cam: np.ndarray) -> np.ndarray:
-    """OpenCV camera-to-world [..., 4, 4] -> OpenGL (nerfstudio) camera-to-world [..., 4, 4]."""
-    return np.asarray(world_T_cam, dtype=np.float64) @ _FLIP_YZ
+    """OpenCV camera-to-world [..., 4, 4] -> OpenGL (nerfstudio) camera-to-world [..., 4, 4], float64."""
+    from mvsa.geometry import opencv_to_opengl_pose  # imported here: mvsa.geometry loads torch
+
+    return opencv_to_opengl_pose(np.asarray(world_T_cam, dtype=np.float64))
 
 
 def opengl_to_opencv_c2w(c2w_opengl: np.ndarray) -> np.ndarray:
     """OpenGL (nerfstudio) camera-to-world [..., 4, 4] (or [..., 3, 4]) -> OpenCV camera-to-world [..., 4, 4]."""
+    from mvsa.geometry import opengl_to_opencv_pose
+
     c2w = np.asarray(c2w_opengl, dtype=np.float64)
     if c2w.shape[-2] == 3:
         bottom = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), c2w.shape[:-2] + (1, 4))
         c2w = np.concatenate([c2w, bottom], axis=-2)
-    return c2w @ _FLIP_YZ  # the flip is its own inverse
+    return opengl_to_opencv_pose(c2w)
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
