@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 import mvsa
+from mvsa.atomic_io import TMP_MARK
 from mvsa.checkpoint import (
     CheckpointError,
     CheckpointNotFoundError,
@@ -130,7 +131,7 @@ def test_own_format_round_trip(hero_checkpoint, tmp_path):
     model = load_model(path)
     own = save_model(model, tmp_path / "weights" / "hero.pt")
     del model
-    assert own.exists() and not list(own.parent.glob(".*.tmp"))  # written atomically
+    assert own.exists() and not list(own.parent.glob(f".*{TMP_MARK}*"))  # written atomically, no temp left
     state, info = read_checkpoint(own)
     assert info.format == "mvsa-splat" and info.kind == "hero" and info.resolution == (480, 640)
     del state
