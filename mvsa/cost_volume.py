@@ -131,21 +131,29 @@ class MLP(nn.Module):
             layers.append(nn.Linear(channels[i], channels[i + 1]))
             layers.append(nn.LeakyReLU(inplace=True))
         self.net = nn.Sequential(*layers[:-1])
+        self.widths = tuple(channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
 
-    def forward_channels_first(self, x_cs: torch.Tensor, scratch: list[torch.Tensor] | None = None) -> torch.Tensor:
-        """The same MLP on a channel-major [C_in, S] matrix (one GEMM per layer): [C_out, S]."""
+    def forward_channels_first(
+        self, x_cs: torch.Tensor, scratch: list[torch.Tensor] | None = None, start_layer: int = 0
+    ) -> torch.Tensor:
+        """The MLP on a channel-major [C_in, S] matrix, one GEMM per layer: [C_out, S].
+
+        ``start_layer`` skips layers already applied (``x_cs`` is then that layer's activation);
+        ``scratch`` optionally gives the output buffers of the remaining layers.
+        """
         linears = [m for m in self.net if isinstance(m, nn.Linear)]
         h = x_cs
-        for i, lin in enumerate(linears):
-            out = None
-            if scratch is not None and i < len(scratch) and scratch[i].shape == (lin.out_features, h.shape[1]):
-                out = scratch[i]
+        for j, lin in enumerate(linears[start_layer:]):
+            i = start_layer + j
             w = lin.weight.to(h.dtype)
             b = lin.bias.to(h.dtype)[:, None]
-            h = torch.addmm(b, w, h, out=out) if out is not None else torch.addmm(b, w, h)
+            if scratch is not None and j < len(scratch) and scratch[j].shape == (lin.out_features, h.shape[1]):
+                h = torch.addmm(b, w, h, out=scratch[j])
+            else:
+                h = torch.addmm(b, w, h)
             if i < len(linears) - 1:
                 F.leaky_relu_(h, 0.01)
         return h
@@ -157,6 +165,13 @@ def pose_distance(pose_b44: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, t
     r_measure = torch.sqrt(2 * (1 - torch.minimum(torch.ones_like(trace) * 3.0, trace) / 3))
     t_measure = torch.linalg.vector_norm(pose_b44[..., :3, 3], dim=-1)
     return torch.sqrt(t_measure**2 + r_measure**2), r_measure, t_measure
+
+
+def _normalise3(x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.normalize(x, dim=0)`` for 3-vectors stacked on dim 0 (elementwise: a reduction over a
+    leading dim of size 3 is slow on CPU)."""
+    norm = torch.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).clamp_min_(1e-12)
+    return torch.div(x, norm, out=out) if out is not None else x / norm
 
 
 def _normalise_over_sources(x_bk: torch.Tensor) -> torch.Tensor:
@@ -172,7 +187,7 @@ class CostVolume(nn.Module):
     returns_mask = False
 
     def __init__(
-        self, matching_height: int, matching_width: int, num_depth_bins: int = 64, max_chunk_samples: int = 1 << 19
+        self, matching_height: int, matching_width: int, num_depth_bins: int = 64, max_chunk_samples: int = 1 << 16
     ) -> None:
         super().__init__()
         self.num_depth_bins = num_depth_bins
@@ -198,16 +213,19 @@ class CostVolume(nn.Module):
     # -- geometry --------------------------------------------------------------------------
 
     def _geometry(self, cur_invK, src_K, src_cam_T_cur_cam, height, width, dtype):
-        device = cur_invK.device
-        pix = self.backprojector.grid(height, width, device, dtype)  # [1, 3, N]
-        rays = cur_invK[:, :3, :3].to(dtype) @ pix  # [B, 3, N] camera rays at depth 1
+        """Reference rays [B, 3, N] (``invK @ pixel``) and source projections [B, K, 3, 4]."""
+        pix = self.backprojector.grid(height, width, cur_invK.device, dtype)  # [1, 3, N]
+        rays = torch.matmul(cur_invK[:, :3, :3].to(dtype), pix)  # [B, 3, N] camera rays at depth 1
         proj = src_K.to(dtype) @ src_cam_T_cur_cam.to(dtype)  # [B, K, 4, 4]
-        # Projection of d * ray is d * (P33 @ ray) + P[:3, 3]: precompute P33 @ ray once.
-        proj_rays = proj[:, :, :3, :3] @ rays[:, None]  # [B, K, 3, N]
-        return rays.permute(1, 0, 2), proj_rays.permute(2, 0, 1, 3), proj[:, :, :3, 3].permute(2, 0, 1)
+        return rays, proj[:, :, :3].contiguous()
 
-    def _chunk_size(self, batch: int, num_src: int, num_pix: int) -> int:
-        return max(1, min(self.num_depth_bins, self.max_chunk_samples // max(1, batch * num_src * num_pix)))
+    def _chunks(self, batch: int, num_src: int, num_pix: int):
+        """(plane step, pixel step): chunks of about ``max_chunk_samples`` samples, small enough
+        for the per-chunk buffers to stay in cache (the sweep is memory bound)."""
+        per_plane = batch * num_src * num_pix
+        if per_plane <= self.max_chunk_samples:
+            return max(1, min(self.num_depth_bins, self.max_chunk_samples // per_plane)), num_pix
+        return 1, max(1, self.max_chunk_samples // (batch * num_src))
 
     def forward(
         self,
@@ -237,55 +255,56 @@ class CostVolume(nn.Module):
         max_b = max_depth.reshape(B).to(dtype)
         planes = make_depth_planes(min_b, max_b, D)  # [B, D]
 
-        rays_3bn, proj_rays_3bkn, proj_t_3bk = self._geometry(cur_invK, src_Ks, src_extrinsics, H, W, dtype)
+        rays, proj = self._geometry(cur_invK, src_Ks, src_extrinsics, H, W, dtype)
         uv_scale = torch.tensor([1 / W, 1 / H], dtype=dtype, device=cur_feats.device)
         src_flat = src_feats.reshape(B * K, C, H, W)
-        state = self._prepare(cur_feats, src_poses, min_b, max_b, rays_3bn)
+        state = self._prepare(cur_feats, src_poses, min_b, max_b, rays)
 
         volume = cur_feats.new_empty(B, D, N)
-        mask_out = None
-        step = self._chunk_size(B, K, N)
-        for d0 in range(0, D, step):
-            d1 = min(D, d0 + step)
+        mask_out = torch.zeros(B, N, dtype=torch.bool, device=cur_feats.device) if return_mask and self.returns_mask else None
+        d_step, n_step = self._chunks(B, K, N)
+        for d0 in range(0, D, d_step):
+            d1 = min(D, d0 + d_step)
             dc = d1 - d0
             planes_c = planes[:, d0:d1]  # [B, dc]
-            cam = torch.addcmul(
-                proj_t_3bk[..., None, None], proj_rays_3bkn[:, :, :, None, :], planes_c[None, :, None, :, None]
-            )  # [3, B, K, dc, N]
-            u, v, z_eps = self.projector.divide(cam, dim=0)  # each [B, K, dc, N]
-            del cam
-            grid = torch.stack([2 * u * uv_scale[0] - 1, 2 * v * uv_scale[1] - 1], dim=-1)
-            warped = F.grid_sample(
-                src_flat, grid.view(B * K, dc * H, W, 2), mode="bilinear", padding_mode="zeros", align_corners=False
-            ).view(B, K, C, dc, N)
-            del grid
-            valid = z_eps > 0  # [B, K, dc, N]
-            volume[:, d0:d1] = self._reduce(state, warped, valid, z_eps, planes_c, rays_3bn)
-            if return_mask and self.returns_mask and d1 == D:
-                last_valid = valid[:, :, -1]
-                u_l, v_l = u[:, :, -1], v[:, :, -1]
-                in_bounds = (u_l > 2) & (u_l < W - 2) & (v_l > 2) & (v_l < H - 2)
-                mask_out = last_valid.any(dim=1) & in_bounds.any(dim=1)
-                mask_out = mask_out.view(B, H, W)
-            del warped, valid, u, v, z_eps
+            for n0 in range(0, N, n_step):
+                n1 = min(N, n0 + n_step)
+                n = n1 - n0
+                # Reference-camera points on the planes, projected into every source (the
+                # official op order: homogeneous points through P[:3] = (K @ src_T_cur)[:3]).
+                points = rays[:, :, None, n0:n1] * planes_c[:, None, :, None]  # [B, 3, dc, n]
+                points_h = torch.cat([points, torch.ones_like(points[:, :1])], dim=1).view(B, 1, 4, dc * n)
+                cam = torch.matmul(proj, points_h).view(B, K, 3, dc, n)
+                u, v, z_eps = self.projector.divide(cam, dim=2)  # [B, K, dc, n] each
+                grid = torch.stack([2 * u * uv_scale[0] - 1, 2 * v * uv_scale[1] - 1], dim=-1)
+                warped = F.grid_sample(
+                    src_flat, grid.view(B * K, 1, dc * n, 2), mode="bilinear", padding_mode="zeros", align_corners=False
+                ).view(B, K, C, dc, n)
+                valid = z_eps > 0  # [B, K, dc, n]
+                volume[:, d0:d1, n0:n1] = self._reduce(state, warped, valid, z_eps, points, (n0, n1), (d0, d1))
+                if mask_out is not None and d1 == D:
+                    u_l, v_l = u[:, :, -1], v[:, :, -1]
+                    in_bounds = (u_l > 2) & (u_l < W - 2) & (v_l > 2) & (v_l < H - 2)
+                    mask_out[:, n0:n1] = valid[:, :, -1].any(dim=1) & in_bounds.any(dim=1)
 
         volume = volume.view(B, D, H, W)
         best = volume.argmax(dim=1)  # [B, H, W]
         lowest_cost = torch.gather(planes, 1, best.view(B, -1)).view(B, H, W)
-        return volume, lowest_cost, planes, mask_out
+        return volume, lowest_cost, planes, None if mask_out is None else mask_out.view(B, H, W)
 
     def _prepare(self, cur_feats, src_poses, min_b, max_b, rays_3bn) -> dict:
         return {"cur": cur_feats.flatten(2)}  # [B, C, N]
 
-    def _reduce(self, state, warped, valid, z_eps, planes_c, rays_3bn) -> torch.Tensor:
+    def _reduce(self, state, warped, valid, z_eps, points, pix_range, plane_range) -> torch.Tensor:
         raise NotImplementedError
 
 
 class DotCostVolume(CostVolume):
     """Mean over sources of the dot product of warped source and reference features."""
 
-    def _reduce(self, state, warped, valid, z_eps, planes_c, rays_3bn) -> torch.Tensor:
-        dots = (warped * state["cur"][:, None, :, None, :]).sum(dim=2) * valid.to(warped.dtype)  # [B, K, dc, N]
+    def _reduce(self, state, warped, valid, z_eps, points, pix_range, plane_range) -> torch.Tensor:
+        n0, n1 = pix_range
+        dots = (warped * state["cur"][:, None, :, None, n0:n1]).sum(dim=2) * valid.to(warped.dtype)  # [B, K, dc, n]
         return dots.mean(dim=1)
 
 
@@ -301,7 +320,7 @@ class ViewAgnosticCostVolume(CostVolume):
         num_depth_bins: int = 64,
         matching_dim_size: int = 16,
         mlp_channels: tuple[int, ...] = (46, 32, 32, 2),
-        max_chunk_samples: int = 1 << 19,
+        max_chunk_samples: int = 1 << 16,
     ) -> None:
         super().__init__(matching_height, matching_width, num_depth_bins, max_chunk_samples)
         expected = hero_input_channels(matching_dim_size)
@@ -310,43 +329,82 @@ class ViewAgnosticCostVolume(CostVolume):
         self.feature_dims = matching_dim_size
         self.mlp = MLP(list(mlp_channels))
 
+    # MLP input channels that vary per (source, plane, pixel); the others are folded into a
+    # per-pixel term (reference features and rays) and a per-(source, plane) term (pose
+    # metadata, plane depth) of the first layer, computed once per forward.
+    def _varying_channels(self) -> list[int]:
+        f = self.feature_dims
+        return list(range(f)) + [2 * f, 2 * f + 1, 2 * f + 3, 2 * f + 4, 2 * f + 8, 2 * f + 9, 2 * f + 10]
+
     def _prepare(self, cur_feats, src_poses, min_b, max_b, rays_3bn) -> dict:
-        B, K = src_poses.shape[:2]
-        dist, r_measure, t_measure = pose_distance(src_poses.to(cur_feats.dtype))  # [B, K] each
+        f = self.feature_dims
+        dtype = cur_feats.dtype
+        B = cur_feats.shape[0]
+        dist, r_measure, t_measure = pose_distance(src_poses.to(dtype))  # [B, K] each
         pose_meta = torch.stack([_normalise_over_sources(dist), r_measure, _normalise_over_sources(t_measure)])
+        cur = cur_feats.flatten(2).permute(1, 0, 2)  # [C, B, N]
+        first = self.mlp.net[0]
+        w1 = first.weight.to(dtype)  # [32, 46]
+        planes = make_depth_planes(min_b, max_b, self.num_depth_bins)  # [B, D]
+        planes_meta = (planes - min_b[:, None]) / max_b[:, None]
+        # [32, B, N]: bias + reference features
+        per_pixel = torch.einsum("oc,cbn->obn", w1[:, f : 2 * f], cur) + first.bias.to(dtype)[:, None, None]
+        # [32, B, K, D]: pose metadata + plane depth
+        per_src_plane = torch.einsum("oc,cbk->obk", w1[:, 2 * f + 11 : 2 * f + 14], pose_meta)[..., None] + (
+            w1[:, 2 * f + 2, None, None, None] * planes_meta[None, :, None, :]
+        )
         return {
-            "cur": cur_feats.flatten(2).permute(1, 0, 2),  # [C, B, N]
-            "pose_meta": pose_meta,  # [3, B, K]
-            "src_centres": src_poses[:, :, :3, 3].to(cur_feats.dtype).permute(2, 0, 1),  # [3, B, K]
-            "min": min_b,
-            "max": max_b,
-            "scratch": None,
+            "cur": cur,
+            "src_centres": src_poses[:, :, :3, 3].to(dtype).permute(2, 0, 1)[..., None, None],  # [3, B, K, 1, 1]
+            "min": min_b.view(B, 1, 1, 1),
+            "max": max_b.view(B, 1, 1, 1),
+            "w_varying": w1[:, self._varying_channels()].contiguous(),  # [32, 23]
+            "w_cur_ray": w1[:, 2 * f + 5 : 2 * f + 8].contiguous(),  # [32, 3]
+            "per_pixel": per_pixel,
+            "per_src_plane": per_src_plane,
+            "buffers": {},
         }
 
-    def _reduce(self, state, warped, valid, z_eps, planes_c, rays_3bn) -> torch.Tensor:
-        B, K, C, dc, N = warped.shape
-        S = B * K * dc * N
-        f = self.feature_dims
-        buf = warped.new_empty(hero_input_channels(f), B, K, dc, N)
-        buf[:f] = warped.permute(2, 0, 1, 3, 4)
-        buf[f : 2 * f] = state["cur"][:, :, None, None, :]
-        mask = valid.to(warped.dtype)
-        buf[2 * f] = mask
-        mn = state["min"].view(B, 1, 1, 1)
-        mx = state["max"].view(B, 1, 1, 1)
-        buf[2 * f + 1] = (z_eps - mn) / mx
-        buf[2 * f + 2] = ((planes_c - state["min"][:, None]) / state["max"][:, None])[:, None, :, None]
-        torch.sum(buf[:f] * buf[f : 2 * f], dim=0, out=buf[2 * f + 3])
-        buf[2 * f + 3] *= mask
-        points = rays_3bn[:, :, None, None, :] * planes_c[None, :, None, :, None]  # [3, B, 1, dc, N]
-        cur_rays = F.normalize(points, dim=0)
-        src_rays = F.normalize(points - state["src_centres"][..., None, None], dim=0)  # [3, B, K, dc, N]
-        buf[2 * f + 4] = F.cosine_similarity(cur_rays, src_rays, dim=0, eps=1e-5)
-        buf[2 * f + 5 : 2 * f + 8] = cur_rays
-        buf[2 * f + 8 : 2 * f + 11] = src_rays
-        buf[2 * f + 11 : 2 * f + 14] = state["pose_meta"][..., None, None]
-        del points, cur_rays, src_rays, mask
+    def _scratch(self, state: dict, name: str, shape: tuple[int, ...], like: torch.Tensor) -> torch.Tensor:
+        """Reusable per-forward buffers (chunks have the same size but for the last ones)."""
+        numel = 1
+        for s in shape:
+            numel *= s
+        buf = state["buffers"].get(name)
+        if buf is None or buf.numel() < numel:
+            buf = like.new_empty(numel)
+            state["buffers"][name] = buf
+        return buf[:numel].view(shape)
 
-        out = self.mlp.forward_channels_first(buf.view(-1, S)).view(2, B, K, dc, N)
+    def _reduce(self, state, warped, valid, z_eps, points, pix_range, plane_range) -> torch.Tensor:
+        B, K, C, dc, n = warped.shape
+        n0, n1 = pix_range
+        d0, d1 = plane_range
+        S = B * K * dc * n
+        f = self.feature_dims
+        x = self._scratch(state, "x", (f + 7, B, K, dc, n), warped)  # the varying MLP inputs
+        x[:f] = warped.permute(2, 0, 1, 3, 4)
+        mask = x[f]
+        mask.copy_(valid)
+        torch.div(z_eps - state["min"], state["max"], out=x[f + 1])
+        torch.sum(x[:f] * state["cur"][:, :, None, None, n0:n1], dim=0, out=x[f + 2])
+        x[f + 2].mul_(mask)
+        points = points.permute(1, 0, 2, 3)[:, :, None]  # [3, B, 1, dc, n]
+        cur_rays = _normalise3(points)
+        src_rays = x[f + 4 : f + 7]
+        _normalise3(points - state["src_centres"], out=src_rays)  # [3, B, K, dc, n]
+        torch.sum(cur_rays * src_rays, dim=0, out=x[f + 3])  # cosine of two unit rays
+        # the reference ray's share of the first layer
+        cur_ray_term = torch.einsum("oc,cbdn->obdn", state["w_cur_ray"], cur_rays[:, :, 0])  # [32, B, dc, n]
+
+        widths = self.mlp.widths
+        h1 = self._scratch(state, "h1", (widths[1], B, K, dc, n), warped)
+        torch.add(state["per_pixel"][:, :, None, None, n0:n1], state["per_src_plane"][:, :, :, d0:d1, None], out=h1)
+        h1 += cur_ray_term[:, :, None]
+        h1 = h1.view(widths[1], S)
+        torch.addmm(h1, state["w_varying"], x.view(f + 7, S), out=h1)
+        F.leaky_relu_(h1, 0.01)
+        rest = [self._scratch(state, f"h{i}", (c, S), warped) for i, c in enumerate(widths[2:], start=2)]
+        out = self.mlp.forward_channels_first(h1, rest, start_layer=1).view(2, B, K, dc, n)
         weights = torch.softmax(out[1], dim=1)
-        return (weights * out[0]).sum(dim=1)  # [B, dc, N]
+        return (weights * out[0]).sum(dim=1)  # [B, dc, n]

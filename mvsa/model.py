@@ -102,7 +102,7 @@ class MVSAConfig:
     """Hidden width of each output head."""
     prediction_scale: float = 1.0
     """Output s0 resolution relative to the input."""
-    max_cost_volume_chunk: int = 1 << 19
+    max_cost_volume_chunk: int = 1 << 16
     """Samples (batch x sources x planes x pixels) the cost volume processes at once."""
 
     @classmethod
@@ -210,9 +210,10 @@ def _check_finite(t: torch.Tensor, name: str) -> None:
         raise MVSAInputError(f"{name} contains NaN or infinite values")
 
 
-def _inverse_pose(world_T_cam: torch.Tensor) -> torch.Tensor:
-    """cam_T_world in float64 then cast back, as the official dataset computes it."""
-    return torch.linalg.inv(world_T_cam.double()).to(world_T_cam.dtype)
+def _inverse_pose(world_T_cam: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """cam_T_world inverted in float64 (from the caller's precision), then cast, as the official
+    dataset computes it."""
+    return torch.linalg.inv(world_T_cam.double()).to(dtype)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -470,17 +471,17 @@ class MVSA(nn.Module):
         src_K = K[:, None].expand(B, M, *K.shape[-2:]) if src_K is None else src_K.to(device=device, dtype=geo)
         K_m = self.matching_K(K, (h, w))
         src_K_m = self.matching_K(src_K, (h, w))
-        ref_pose = ref_world_T_cam.to(device=device, dtype=geo)
-        src_pose = src_world_T_cam.to(device=device, dtype=geo)
+        ref_pose = ref_world_T_cam.to(device=device)
+        src_pose = src_world_T_cam.to(device=device)
         return MVSAInputs(
             ref_image=self.preprocess_images(ref_image.to(device)) if ref_image is not None else None,
             src_images=self.preprocess_images(src_images.to(device)) if src_images is not None else None,
             ref_invK_matching=torch.linalg.inv(K_m),
             src_K_matching=src_K_m,
-            ref_world_T_cam=ref_pose,
-            ref_cam_T_world=_inverse_pose(ref_pose),
-            src_world_T_cam=src_pose,
-            src_cam_T_world=_inverse_pose(src_pose),
+            ref_world_T_cam=ref_pose.to(geo),
+            ref_cam_T_world=_inverse_pose(ref_pose, geo),
+            src_world_T_cam=src_pose.to(geo),
+            src_cam_T_world=_inverse_pose(src_pose, geo),
         )
 
     # -- the cascade ---------------------------------------------------------------------------
@@ -591,6 +592,8 @@ class MVSA(nn.Module):
                 f"ref_image must be [B, 3, H, W] and src_images [B, M, 3, H, W]; got {tuple(ref_image.shape)} "
                 f"and {tuple(src_images.shape)}"
             )
+        if ref_image.shape[-3] != 3:
+            raise MVSAInputError(f"images must be RGB [B, 3, H, W], got {tuple(ref_image.shape)}")
         B, M = src_images.shape[:2]
         if M < 1:
             raise MVSAInputError("MVSA needs at least one source view")
@@ -616,7 +619,7 @@ class MVSA(nn.Module):
 
 def build_model(
     kind: str = "hero",
-    resolution: Sequence[int] | None = (480, 640),
+    resolution: Sequence[int] | None = None,
     *,
     device: str | torch.device = "cpu",
     init: str = "random",
@@ -626,7 +629,7 @@ def build_model(
 
     Args:
         kind: "hero" or "dot" (architecture read from ``configs/mvsa_<kind>.yaml``).
-        resolution: model input (H, W); None keeps the config's.
+        resolution: model input (H, W); None keeps the config's (480x640 for both kinds).
         device: where parameters and buffers live.
         init: "random" (PyTorch default initialisation), or "empty": parameters allocated but
             not initialised (built on the meta device, then ``to_empty``), for loading weights
