@@ -202,27 +202,23 @@ class Estimator:
             src_Ks.append(np.stack([k for _, k in loaded]))
         dev = self.device
         kwargs = {}
-        if self.uses_features:
+        if self.uses_features:  # MVSA: cached matching features; its own autocast, geometry in fp32
             kwargs["ref_matching_feats"] = torch.stack(
-                [self._matching(r, img) for r, img in zip(refs, ref_imgs)]).to(dev)
+                [self._matching(r, img) for r, img in zip(refs, ref_imgs)]).to(dev)  # [B, C, h/4, w/4]
             kwargs["src_matching_feats"] = torch.stack(
                 [torch.stack([self._matching(s, img) for s, img in zip(srcs, imgs)])
-                 for srcs, imgs in zip(sources, src_imgs)]).to(dev)
-        ref_pose = torch.from_numpy(poses[refs]).float().to(dev)  # [B, 4, 4]
-        src_pose = torch.from_numpy(np.stack([poses[s] for s in sources])).float().to(dev)  # [B, M, 4, 4]
-        if self.uses_features:  # MVSA: its own autocast for the networks, geometry in fp32
+                 for srcs, imgs in zip(sources, src_imgs)]).to(dev)  # [B, M, C, h/4, w/4]
             kwargs["precision"] = self.precision
-        with torch.inference_mode():
-            pred = self.model.predict(
-                torch.stack(ref_imgs).to(dev),
-                torch.stack(src_imgs).to(dev),
-                torch.from_numpy(np.stack(ref_Ks)).float().to(dev),
-                ref_pose,
-                src_pose,
-                num_refinements=1,
-                src_K=torch.from_numpy(np.stack(src_Ks)).float().to(dev),
-                **kwargs,
-            )
+        pred = self.model.predict(
+            torch.stack(ref_imgs).to(dev),  # [B, 3, h, w] uint8
+            torch.stack(src_imgs).to(dev),  # [B, M, 3, h, w]
+            torch.from_numpy(np.stack(ref_Ks)).float().to(dev),  # [B, 3, 3]
+            torch.from_numpy(poses[refs]).float().to(dev),  # [B, 4, 4]
+            torch.from_numpy(np.stack([poses[s] for s in sources])).float().to(dev),  # [B, M, 4, 4]
+            num_refinements=1,
+            src_K=torch.from_numpy(np.stack(src_Ks)).float().to(dev),  # [B, M, 3, 3]
+            **kwargs,
+        )
         depth = pred.depth.float()
         if depth.dim() == 2:
             depth = depth[None]
