@@ -350,27 +350,25 @@ def test_two_process_torchrun_matches_one_process(room, room_run, tmp_path):
 def test_killed_run_leaves_no_partial_file_and_resumes(room, tmp_path):
     output = tmp_path / "killed"
     proc = _run_cli(["-m", "mvsa_splat", "precompute", "--data", str(room), "--output", str(output), *FAST,
-                     "--frames", "0:5"])
-    first_depth = pio.map_path(output, "depth", "frame_00000")
+                     "--frames", "0:8"])
+    shard = pio.shard_path(output, 0)
     deadline = time.time() + 300
-    while not first_depth.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.3)  # into the next frame
+    while proc.poll() is None and time.time() < deadline:
+        if shard.exists() and json.loads(shard.read_text())["frames"]:
+            break  # the first frame is finished (recorded); the second is in flight
+        time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=60)
-    assert first_depth.exists()
-    finished = 0
+    recorded = json.loads(shard.read_text())["frames"]
+    assert 1 <= len(recorded) < 8
     for kind in ("depth", "normal"):
         for path in (output / kind).glob("*.npy"):
-            array = np.load(path)  # every final name holds a complete file
-            assert array.shape[:2] == (120, 160)
-            finished += kind == "depth"
-    assert 1 <= finished < 5
-    summary = _precompute("--data", room, "--output", output, *FAST, "--frames", "0:5")
-    assert summary.depth_skipped >= 1 and summary.depth_computed + summary.depth_skipped == 5
+            assert np.load(path).shape[:2] == (120, 160)  # every final name holds a complete file
+    summary = _precompute("--data", room, "--output", output, *FAST, "--frames", "0:8")
+    assert summary.depth_skipped == len(recorded) and summary.depth_computed == 8 - len(recorded)
     assert not [p for p in output.rglob("*") if pio.TMP_MARK in p.name]
     index = json.loads((output / pio.INDEX_NAME).read_text())
-    assert len(index["frames"]) == 5 and all(e["status"] == "done" for e in index["frames"].values())
+    assert len(index["frames"]) == 8 and all(e["status"] == "done" for e in index["frames"].values())
 
 
 # ---------------------------------------------------------------------------------------------
@@ -434,11 +432,13 @@ def test_hero_with_parity_weights_end_to_end(tmp_path):
 def test_ctrl_c_keeps_finished_frames_and_saves_the_index(room, tmp_path):
     output = tmp_path / "interrupted"
     proc = _run_cli(["-m", "mvsa_splat", "precompute", "--data", str(room), "--output", str(output), *FAST,
-                     "--frames", "0:5"])
-    first_depth = pio.map_path(output, "depth", "frame_00000")
+                     "--frames", "0:8"])
+    shard = pio.shard_path(output, 0)
     deadline = time.time() + 300
-    while not first_depth.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.05)
+    while proc.poll() is None and time.time() < deadline:
+        if shard.exists() and json.loads(shard.read_text())["frames"]:
+            break
+        time.sleep(0.02)
     proc.send_signal(signal.SIGINT)
     log, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, log[-2000:]
@@ -446,7 +446,7 @@ def test_ctrl_c_keeps_finished_frames_and_saves_the_index(room, tmp_path):
     index = json.loads((output / pio.INDEX_NAME).read_text())
     assert index["run"]["finished"] is False
     assert index["frames"]["frame_00000"]["status"] in ("depth", "done")
-    assert len(index["frames"]) < 5
+    assert 1 <= len(index["frames"]) < 8
 
 
 def test_distorted_capture_records_the_undistorted_K(room, tmp_path):
@@ -488,7 +488,7 @@ def _worker_pid(parent: int, rank: int) -> int | None:
 def test_restart_after_a_killed_rank_redoes_only_unfinished_frames(room, tmp_path):
     output = tmp_path / "ranks"
     args = ["-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvsa_splat",
-            "precompute", "--data", str(room), "--output", str(output), *FAST, "--frames", "0:6"]
+            "precompute", "--data", str(room), "--output", str(output), *FAST, "--frames", "0:8"]
     proc = _run_cli(args)
     shard1 = pio.shard_path(output, 1)
     deadline = time.time() + 300
@@ -503,11 +503,11 @@ def test_restart_after_a_killed_rank_redoes_only_unfinished_frames(room, tmp_pat
     assert proc.returncode != 0
     finished = {stem: pio.map_path(output, "depth", stem).stat().st_mtime_ns
                 for _, index in pio.read_all_indices(output) for stem in index["frames"]}
-    assert 1 <= len(finished) < 6 and not (output / pio.INDEX_NAME).exists()
+    assert 1 <= len(finished) < 8 and not (output / pio.INDEX_NAME).exists()
     proc = _run_cli(args)
     log, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, log[-3000:]
     index = json.loads((output / pio.INDEX_NAME).read_text())
-    assert len(index["frames"]) == 6 and all(e["status"] == "done" for e in index["frames"].values())
+    assert len(index["frames"]) == 8 and all(e["status"] == "done" for e in index["frames"].values())
     for stem, mtime in finished.items():  # finished frames were not computed again
         assert pio.map_path(output, "depth", stem).stat().st_mtime_ns == mtime
