@@ -72,7 +72,8 @@ class PrecomputeConfig:
     """Output folder; default CAPTURE/mvsa."""
     resolution: Optional[str] = None
     """Model input size WxH; with --keep-aspect only its pixel count is used (the budget). Default: 640x480 (the
-    official MVSA size) for mvsa, 320x240 for planesweep (its cost grows with the pixels, its accuracy little)."""
+    official MVSA size) for mvsa; for planesweep 320x240 or the capture's size if smaller (its cost grows with
+    the pixels, its accuracy little)."""
     max_pixels: Optional[int] = None
     """Pixel budget of the model input (overrides the area of --resolution)."""
     keep_aspect: bool = True
@@ -243,8 +244,9 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         poses = np.stack([np.asarray(f.world_T_cam, dtype=np.float64) for f in frames])  # [N, 4, 4]
         selected = parse_frames(config.frames, stems)
         output = output_dir(config)
-        resolution_hw = model_resolution((frames[0].width, frames[0].height), budget_text(config),
-                                         config.max_pixels, config.keep_aspect)
+        max_pixels = budget_pixels(config, frames[0])
+        resolution_hw = model_resolution((frames[0].width, frames[0].height), budget_text(config), max_pixels,
+                                         config.keep_aspect)
         cache = FeatureCache(config.cache_mb * 2**20)
         estimator = build_estimator(config.model, config.checkpoint, resolution_hw,
                                     dist_utils.rank_device(config.device, rank), config.precision,
@@ -254,7 +256,7 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         _check_settings(output, settings, digest, config.overwrite, rank)
         thresholds = ConsistencyThresholds(config.confidence_rel_depth, config.confidence_reproj_px)
         ctx = RunContext(config, capture, frames, stems, poses, output, estimator, cache, rank, digest,
-                         _header(config, settings, digest, estimator), select_all(poses, selected, config.num_sources),
+                         _header(config, settings, digest, estimator, max_pixels), select_all(poses, selected, config.num_sources),
                          thresholds)
         mine = dist_utils.shard(selected, rank)
         summary = PrecomputeSummary(output=output, index_path=output / pio.INDEX_NAME, frames=len(selected))
@@ -287,6 +289,14 @@ def budget_text(config: PrecomputeConfig) -> str:
     if config.resolution:
         return config.resolution
     return DEFAULT_RESOLUTION["planesweep" if config.model == "planesweep" else "mvsa"]
+
+
+def budget_pixels(config: PrecomputeConfig, frame) -> int | None:
+    """--max-pixels; the plane sweep's default budget is also capped at the capture's own size."""
+    if config.max_pixels or config.resolution or config.model != "planesweep":
+        return config.max_pixels
+    width, height = parse_wh(DEFAULT_RESOLUTION["planesweep"])
+    return min(width * height, frame.width * frame.height)
 
 
 def output_dir(config: PrecomputeConfig) -> Path:
@@ -329,7 +339,7 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
     }
 
 
-def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator) -> dict:
+def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator, max_pixels: int | None) -> dict:
     return {
         "format": "mvsa_index/1",
         "tool": {"name": "mvsa_splat precompute", "version": __version__, "pipeline": PIPELINE_VERSION},
@@ -337,7 +347,7 @@ def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator) ->
         "settings": settings,
         "settings_hash": digest,
         "model": {"kind": estimator.kind, "checkpoint": estimator.checkpoint},
-        "resolution": {"model_hw": settings["model_resolution_hw"], "budget": config.max_pixels or budget_text(config),
+        "resolution": {"model_hw": settings["model_resolution_hw"], "budget": max_pixels or budget_text(config),
                        "keep_aspect": config.keep_aspect, "rule": ASPECT_RULE if config.keep_aspect else "as given"},
         "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
         "conventions": CONVENTIONS,

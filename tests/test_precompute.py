@@ -52,6 +52,21 @@ def test_model_resolution_options():
         model_resolution((640, 480), "640", None, keep_aspect=True)
 
 
+def test_default_budget_per_model():
+    from types import SimpleNamespace
+
+    from mvsa_splat.precompute import PrecomputeConfig, budget_pixels, budget_text
+
+    small, large = SimpleNamespace(width=160, height=120), SimpleNamespace(width=1920, height=1080)
+    mvsa_cfg = PrecomputeConfig(data=Path("x"))
+    sweep = PrecomputeConfig(data=Path("x"), model="planesweep")
+    assert budget_text(mvsa_cfg) == "640x480" and budget_pixels(mvsa_cfg, small) is None
+    assert budget_text(sweep) == "320x240"
+    assert budget_pixels(sweep, small) == 160 * 120 and budget_pixels(sweep, large) == 320 * 240
+    explicit = PrecomputeConfig(data=Path("x"), model="planesweep", resolution="640x480")
+    assert budget_pixels(explicit, small) is None  # an explicit size is used as given
+
+
 def test_parse_frames():
     stems = [f"f{i:02d}" for i in range(10)]
     assert parse_frames("all", stems) == list(range(10))
