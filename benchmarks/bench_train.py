@@ -12,7 +12,9 @@ alike), for the same number of iterations:
   (when --planesweep, the default).
 Then renders every view at full resolution and prints the rendered depth's error against the true
 depth (abs-rel, inliers within 5 %), PSNR on the held-out and training views, and the per-iteration
-time of each run relative to plain Splatfacto (median of paired steps). Writes OUT/bench_train.json.
+time of each run relative to plain Splatfacto: wall time (median of paired steps) and this process's
+CPU time (total over the run; robust to the load of other processes on a shared machine).
+Writes OUT/bench_train.json.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import statistics
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -114,18 +116,19 @@ def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: boo
     return trainer
 
 
-def _step(trainer, step: int) -> float:
-    """One iteration exactly as nerfstudio's Trainer.train runs it, minus logging; seconds."""
+def _step(trainer, step: int) -> Tuple[float, float]:
+    """One iteration exactly as nerfstudio's Trainer.train runs it, minus logging:
+    (wall seconds, CPU seconds of this process; the latter is robust to other processes' load)."""
     from nerfstudio.engine.callbacks import TrainingCallbackLocation
 
-    tick = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     trainer.pipeline.train()
     for callback in trainer.callbacks:
         callback.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
     trainer.train_iteration(step)
     for callback in trainer.callbacks:
         callback.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
-    return time.perf_counter() - tick
+    return time.perf_counter() - wall, time.process_time() - cpu
 
 
 @torch.no_grad()
@@ -192,7 +195,7 @@ def main(cfg: BenchConfig) -> dict:
         if sweep is not None:
             runs["mvsa (planesweep)"] = (sweep, True)
     trainers = {name: _trainer(cfg, root, maps, reg, name.split(" ")[0] + str(i)) for i, (name, (maps, reg)) in enumerate(runs.items())}
-    times: Dict[str, List[float]] = {name: [] for name in trainers}
+    times: Dict[str, List[Tuple[float, float]]] = {name: [] for name in trainers}
     tick = time.perf_counter()
     for step in range(cfg.iterations):
         for name, trainer in trainers.items():
@@ -200,24 +203,29 @@ def main(cfg: BenchConfig) -> dict:
         if (step + 1) % 100 == 0:
             print(f"step {step + 1}/{cfg.iterations}  {time.perf_counter() - tick:.0f} s")
     results = {}
+    skip = min(10, cfg.iterations // 10)  # first steps: allocator and cache warm-up
     for name, trainer in trainers.items():
-        steady = times[name][10:] or times[name]
-        base = times["splatfacto"][10:] or times["splatfacto"]
-        ratios = [t / b for t, b in zip(steady, base)]
+        steady, base = times[name][skip:], times["splatfacto"][skip:]
+        wall, cpu = [t[0] for t in steady], [t[1] for t in steady]
         results[name] = {
             **_evaluate(trainer, root),
-            "ms_per_iter_median": 1000 * statistics.median(steady),
-            "time_vs_splatfacto": statistics.median(ratios),
+            "ms_per_iter_median": 1000 * statistics.median(wall),
+            "cpu_ms_per_iter_median": 1000 * statistics.median(cpu),
+            # paired steps (same step index, run back to back): the load of other processes cancels
+            "time_vs_splatfacto": statistics.median([t[0] / b[0] for t, b in zip(steady, base)]),
+            "cpu_time_vs_splatfacto": sum(cpu) / sum(b[1] for b in base),
         }
         maps = runs[name][0]
         results[name]["prior_abs_rel_median"] = _map_error(root, maps) if maps is not None else float("nan")
-    header = f"{'run':<20} {'depth absrel':>12} {'median':>8} {'<5%':>6} {'cover':>6} {'PSNR ev':>8} {'PSNR tr':>8} {'#G':>6} {'ms/it':>7} {'x splat':>7} {'prior':>7}"
+    header = (f"{'run':<20} {'depth absrel':>12} {'median':>8} {'<5%':>6} {'cover':>6} {'PSNR ev':>8} {'PSNR tr':>8} "
+              f"{'#G':>6} {'ms/it':>7} {'x splat':>7} {'cpu ms':>7} {'x splat':>7} {'prior':>7}")
     print(f"\n{cfg.scene}, {cfg.views} views {cfg.width}x{cfg.height}, {cfg.iterations} iterations, CPU ({cfg.threads} threads)")
     print(header)
     for name, r in results.items():
         print(f"{name:<20} {r['depth_abs_rel_mean']:>12.4f} {r['depth_abs_rel_median']:>8.4f} {r['depth_inliers_5pct']:>6.3f} "
               f"{r['coverage']:>6.3f} {r['psnr_eval']:>8.2f} {r['psnr_train']:>8.2f} {r['gaussians']:>6d} "
-              f"{r['ms_per_iter_median']:>7.1f} {r['time_vs_splatfacto']:>7.3f} {r['prior_abs_rel_median']:>7.4f}")
+              f"{r['ms_per_iter_median']:>7.1f} {r['time_vs_splatfacto']:>7.3f} {r['cpu_ms_per_iter_median']:>7.1f} "
+              f"{r['cpu_time_vs_splatfacto']:>7.3f} {r['prior_abs_rel_median']:>7.4f}")
     report = {"config": {k: str(v) for k, v in asdict(cfg).items()}, "results": results}
     (cfg.out / "bench_train.json").write_text(json.dumps(report, indent=2))
     print(f"\nwrote {cfg.out / 'bench_train.json'}")

@@ -6,7 +6,8 @@ Each batch gets, next to ``image`` [H, W, 3]:
   dataparser applied to the poses), 0 = invalid (sky, no match);
 - ``mvsa_normal`` [H, W, 3] float32, unit vectors in the frame the model renders normals in (the
   OpenCV camera frame of gsplat's view matrices), facing the camera, 0 = invalid;
-- ``mvsa_confidence`` [H, W, 1] float32 in [0, 1] (1 when the precompute wrote none).
+- ``mvsa_confidence`` [H, W, 1] float32 in [0, 1] (1 when the precompute wrote none), 0 where
+  the depth is invalid.
 
 The maps are stored at the capture's image size; they are resized to the size of the image the
 dataset loads (nerfstudio's ``downscale_factor`` / ``camera_res_scale_factor``), and during training
@@ -102,10 +103,17 @@ def resize_maps(
     factor = int(round(fy))
     if factor >= 2 and abs(fy - factor) < 1e-6 and abs(fx - factor) < 1e-6:
         return downscale_maps(depth, normal, confidence, factor)
-    rows = ((torch.arange(size[0], dtype=torch.float64) + 0.5) * fy).floor().long().clamp_max(height - 1)
-    cols = ((torch.arange(size[1], dtype=torch.float64) + 0.5) * fx).floor().long().clamp_max(width - 1)
-    pick = lambda m: m[rows][:, cols]  # noqa: E731
-    return pick(depth), pick(normal), pick(confidence)
+    return nearest_resize(depth, size), nearest_resize(normal, size), nearest_resize(confidence, size)
+
+
+def nearest_resize(value: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
+    """value [H, W, C] at size (H', W'), each output pixel taking the input pixel under its centre."""
+    height, width = value.shape[:2]
+    if (height, width) == tuple(size):
+        return value
+    rows = ((torch.arange(size[0], dtype=torch.float64) + 0.5) * height / size[0]).floor().long().clamp_max(height - 1)
+    cols = ((torch.arange(size[1], dtype=torch.float64) + 0.5) * width / size[1]).floor().long().clamp_max(width - 1)
+    return value[rows.to(value.device)][:, cols.to(value.device)]
 
 
 def _applied_scale(data: Path) -> float:
@@ -210,6 +218,7 @@ class MVSADataset(InputDataset):
         normal_t = F.normalize(normal_t, dim=-1, eps=1e-12)
         normal_t = convert_normals(normal_t, self.normal_frame)
         conf_t = torch.from_numpy(np.nan_to_num(confidence.astype(np.float32)))[..., None].clamp(0.0, 1.0)
+        conf_t = torch.where(depth_t > 0, conf_t, torch.zeros_like(conf_t))  # invalid depth: no confidence
         return {"mvsa_depth": depth_t, "mvsa_normal": normal_t, "mvsa_confidence": conf_t}
 
     def get_metadata(self, data: Dict) -> Dict:

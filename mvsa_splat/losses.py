@@ -1,11 +1,13 @@
 """Geometry regularisers of mvsa-splatfacto: depth, normal, depth-normal consistency, flattening.
 
-Pure functions on one image (no nerfstudio): maps are ``[H, W]`` (scalars) or ``[H, W, 3]``
-(vectors, nerfstudio's channels-last layout). Every image term is a weighted mean over pixels with
-a per-pixel ``weight`` ``[H, W]`` that is zero where the MVSA depth is invalid (sky, no match) and
-otherwise the MVSA confidence (see :func:`prior_weight`). Normals are unit vectors in one camera
-frame, the same for both arguments (mvsa-splatfacto uses the OpenCV camera frame of gsplat's
-view matrices, facing the camera).
+Pure functions on one image (no nerfstudio): scalar maps are ``[H, W]``, normal maps ``[3, H, W]``
+(channels first, as ``mvsa.geometry.normals_from_depth``: on a CPU, reductions over a trailing
+axis of 3 and ops such as ``torch.where``, ``norm`` and ``linalg.cross`` cost 10-200x an
+elementwise product, so the training-loop code here uses products and sums over planes only).
+Every image term is a weighted mean over pixels with a per-pixel ``weight`` ``[H, W]`` that is zero
+where the MVSA depth is invalid (sky, no match) and otherwise the MVSA confidence (see
+:func:`prior_weight`). Normals are unit vectors in one camera frame, the same for both arguments
+(mvsa-splatfacto uses the OpenCV camera frame of gsplat's view matrices, facing the camera).
 
 The default weights and warm-ups live in ``configs/splat_losses.yaml`` (:func:`load_loss_defaults`).
 """
@@ -135,17 +137,18 @@ def depth_loss(
     """
     if pred.shape != target.shape or weight.shape != target.shape:
         raise ValueError(f"depth_loss: shapes differ: pred {tuple(pred.shape)}, target {tuple(target.shape)}, weight {tuple(weight.shape)}")
-    safe_target = torch.where(weight > 0, target, torch.ones_like(target))
+    # invalid targets (0) have weight 0; a finite render keeps their product 0
     if kind == "l1":
-        return weighted_mean((pred - safe_target).abs(), weight)
+        return weighted_mean((pred - target).abs(), weight)
     if kind == "log_l1":
-        return weighted_mean(torch.log1p((pred - safe_target).abs()), weight)
+        return weighted_mean(torch.log1p((pred - target).abs()), weight)
     if kind == "edge_aware_log_l1":
         if image is None:
             raise ValueError("depth_loss: kind 'edge_aware_log_l1' needs the image")
         edge = image_edge_weight(image.to(pred.dtype), edge_gamma)
-        return weighted_mean(torch.log1p((pred - safe_target).abs()), weight * edge)
+        return weighted_mean(torch.log1p((pred - target).abs()), weight * edge)
     if kind == "scale_invariant":
+        safe_target = torch.where(weight > 0, target, torch.ones_like(target))
         g = torch.log(pred.clamp_min(1e-6)) - torch.log(safe_target.clamp_min(1e-6))  # [H, W]
         mean_g = weighted_mean(g, weight)
         variance = weighted_mean(g * g, weight) - mean_g * mean_g
@@ -156,26 +159,42 @@ def depth_loss(
 # ----------------------------------------------------------------------------- normals
 
 
+def dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Per-pixel dot product [H, W] of vector maps [3, H, W]."""
+    return (a * b).sum(dim=0)
+
+
+def normalise(v: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Unit vectors along dim 0 of v [3, ...] (zero stays zero)."""
+    return v * (v * v).sum(dim=0, keepdim=True).clamp_min(eps * eps).rsqrt()
+
+
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product along dim 0 of [3, ...] tensors."""
+    (ax, ay, az), (bx, by, bz) = a.unbind(0), b.unbind(0)
+    return torch.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx))
+
+
 def normal_error(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Per-pixel L1 + (1 - cos) [H, W] between normals [H, W, 3] (both unit, same frame)."""
-    l1 = (pred - target).abs().sum(dim=-1)
-    cos = (pred * target).sum(dim=-1)
-    return l1 + (1.0 - cos)
+    """Per-pixel L1 + (1 - cos) [H, W] between normal maps [3, H, W] (both unit, same frame)."""
+    return ((pred - target).abs() - pred * target).sum(dim=0) + 1.0
 
 
 def normal_loss(pred: torch.Tensor, target: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """Gaussian-normal term: weighted mean of L1 + (1 - cos) between the rendered Gaussian normals
-    pred [H, W, 3] and the MVSA normals target [H, W, 3]; weight [H, W]."""
+    pred [3, H, W] and the MVSA normals target [3, H, W]; weight [H, W]."""
     return weighted_mean(normal_error(pred, target), weight)
 
 
 def vcr_weight(render_normal: torch.Tensor, prior_normal: torch.Tensor, temperature: float) -> torch.Tensor:
     """VCR-GauS confidence [H, W] of the prior normal: exp((cos(n_render, n_prior) - 1) / t).
 
-    1 where the rendered Gaussian normal agrees with the MVSA normal, falling as the angle grows, so
-    that a wrong prior (or a not yet converged surface) does not drag the depth. Detached."""
-    cos = (render_normal * prior_normal).sum(dim=-1).clamp(-1.0, 1.0)
-    return torch.exp((cos - 1.0) / temperature).detach()
+    1 where the rendered Gaussian normal [3, H, W] agrees with the MVSA normal [3, H, W], falling
+    as the angle grows, so that a wrong prior (or a not yet converged surface) does not drag the
+    depth. Detached."""
+    with torch.no_grad():
+        cos = dot(render_normal, prior_normal).clamp_(-1.0, 1.0)
+        return cos.sub_(1.0).div_(temperature).exp_()
 
 
 def depth_normal_loss(
@@ -186,21 +205,60 @@ def depth_normal_loss(
     temperature: float = 0.2,
 ) -> torch.Tensor:
     """Depth-normal consistency: L1 + (1 - cos) between the normals of the rendered depth
-    depth_normal [H, W, 3] (zero vector = undefined, ignored) and the MVSA normals [H, W, 3],
-    weighted by ``weight`` [H, W] and, given the rendered Gaussian normals, by :func:`vcr_weight`."""
-    defined = (depth_normal.detach().abs().sum(dim=-1) > 0).to(weight.dtype)
-    w = weight * defined
+    depth_normal [3, H, W] and the MVSA normals [3, H, W], weighted by ``weight`` [H, W] (zero
+    where either normal is undefined) and, given the rendered Gaussian normals [3, H, W], by
+    :func:`vcr_weight`."""
+    w = weight
     if render_normal is not None:
         w = w * vcr_weight(render_normal, prior_normal, temperature)
     return weighted_mean(normal_error(depth_normal, prior_normal), w)
 
 
-def normals_from_rendered_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """Normals [H, W, 3] of a rendered depth [H, W] (OpenCV camera frame, facing the camera,
-    zero where undefined), differentiable; K [3, 3] at the depth's resolution, +0.5 pixel centres."""
-    from mvsa.geometry import normals_from_depth  # [3, H, W]
+def pixel_rays(height: int, width: int, K: torch.Tensor) -> torch.Tensor:
+    """Camera rays [3, H, W] with z = 1 through the pixel centres (+0.5 convention), OpenCV frame."""
+    fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+    return _cached_rays(height, width, fx, fy, cx, cy, K.dtype, str(K.device))
 
-    return normals_from_depth(depth, K.to(depth.dtype)).permute(1, 2, 0)
+
+@lru_cache(maxsize=64)
+def _cached_rays(height: int, width: int, fx: float, fy: float, cx: float, cy: float, dtype: torch.dtype, device: str) -> torch.Tensor:
+    u = (torch.arange(width, dtype=torch.float64) + 0.5 - cx) / fx  # [W]
+    v = (torch.arange(height, dtype=torch.float64) + 0.5 - cy) / fy  # [H]
+    rays = torch.stack((u.expand(height, width), v[:, None].expand(height, width), torch.ones(height, width, dtype=torch.float64)))
+    return rays.to(dtype=dtype, device=device)
+
+
+def _one_sided_tangent(points: torch.Tensor, dim: int) -> torch.Tensor:
+    """Per-pixel tangent [3, H, W] along dim (1 rows, 2 columns) of points [3, H, W]: the
+    difference to the neighbour (before or after) with the smaller depth change, so a pixel beside
+    a depth edge keeps its own surface's tangent instead of spanning the jump."""
+    n = points.shape[dim]
+    diff = points.narrow(dim, 1, n - 1) - points.narrow(dim, 0, n - 1)  # [3, ..., n-1, ...]
+    after_pad = (0, 1) if dim == 2 else (0, 0, 0, 1)
+    before_pad = (1, 0) if dim == 2 else (0, 0, 1, 0)
+    with torch.no_grad():
+        jump = diff[2].abs()  # [H, W-1] or [H-1, W]
+        inf = float("inf")
+        use_after = (F.pad(jump, after_pad, value=inf) <= F.pad(jump, before_pad, value=inf)).to(points.dtype)
+    after, before = F.pad(diff, after_pad), F.pad(diff, before_pad)  # [3, H, W]
+    return before + (after - before) * use_after
+
+
+def normals_from_rendered_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Normals [3, H, W] of a rendered depth [H, W], differentiable: OpenCV camera frame, facing
+    the camera (n . p <= 0), the convention of ``mvsa.geometry.normals_from_depth``. On each axis
+    the tangent is the difference to the neighbour with the smaller depth change, so a pixel beside
+    a depth edge keeps its own surface. (``mvsa.geometry`` also handles invalid depth; a rendered
+    depth is valid everywhere, so this leaner version suffices in the training loop.)
+    K [3, 3] at the depth's resolution, +0.5 pixel centres."""
+    height, width = depth.shape
+    points = depth[None] * pixel_rays(height, width, K.to(depth.dtype))  # [3, H, W]
+    along_u = _one_sided_tangent(points, 2)
+    along_v = _one_sided_tangent(points, 1)
+    normals = cross(along_v, along_u)  # x right, y down: v x u faces the camera
+    with torch.no_grad():
+        facing = 1.0 - 2.0 * (dot(normals, points) > 0).to(depth.dtype)  # -1 flips the odd fold
+    return normalise(normals * facing)
 
 
 # ----------------------------------------------------------------------------- Gaussians
@@ -213,32 +271,24 @@ def flatten_loss(log_scales: torch.Tensor) -> torch.Tensor:
     return torch.exp(log_scales).amin(dim=-1).mean()
 
 
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:
-    """Rotation matrices [N, 3, 3] of quaternions [N, 4] (w, x, y, z; normalised here)."""
-    w, x, y, z = F.normalize(quats, dim=-1).unbind(-1)
-    return torch.stack(
-        (
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ),
-        dim=-1,
-    ).reshape(quats.shape[:-1] + (3, 3))
-
-
 def gaussian_normals(
     means: torch.Tensor, quats: torch.Tensor, log_scales: torch.Tensor, viewmat: torch.Tensor
 ) -> torch.Tensor:
     """Camera-frame normals [N, 3] of Gaussians: the axis of the smallest scale, rotated into the
     camera of viewmat [4, 4] (world -> camera, OpenCV frame as gsplat's) and flipped to face it.
 
-    means [N, 3], quats [N, 4] (w, x, y, z), log_scales [N, 3]. Differentiable in quats; the choice
-    of axis and the sign are discrete."""
-    rot = quat_to_rotmat(quats)  # [N, 3, 3], columns = local axes in the world
-    axis = log_scales.detach().argmin(dim=-1)  # [N]
-    normal_world = torch.gather(rot, 2, axis.view(-1, 1, 1).expand(-1, 3, 1)).squeeze(-1)  # [N, 3]
+    means [N, 3], quats [N, 4] (w, x, y, z; normalised here), log_scales [N, 3]. Differentiable in
+    quats; the choice of axis and the sign are discrete.
+    """
+    q = F.normalize(quats, dim=-1)
+    w, xyz = q[:, :1], q[:, 1:]  # [N, 1], [N, 3]
+    axis = F.one_hot(log_scales.detach().argmin(dim=-1), 3).to(q.dtype)  # [N, 3] local short axis
+    # rotate the axis by the quaternion: v' = v + w t + xyz x t with t = 2 xyz x v
+    t = 2.0 * torch.linalg.cross(xyz, axis, dim=-1)
+    normal_world = axis + w * t + torch.linalg.cross(xyz, t, dim=-1)  # [N, 3]
     R = viewmat[:3, :3]
     normal_cam = normal_world @ R.T  # [N, 3]
-    mean_cam = means @ R.T + viewmat[:3, 3]  # [N, 3]
-    towards = ((normal_cam * mean_cam.detach()).sum(dim=-1, keepdim=True) > 0).to(normal_cam.dtype)
-    return normal_cam * (1.0 - 2.0 * towards)
+    mean_cam = means.detach() @ R.T + viewmat[:3, 3]  # [N, 3]
+    with torch.no_grad():
+        facing = 1.0 - 2.0 * ((normal_cam * mean_cam).sum(dim=-1, keepdim=True) > 0).to(normal_cam.dtype)
+    return normal_cam * facing

@@ -30,7 +30,13 @@ from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
 
 from mvsa_splat import losses
-from mvsa_splat.data import MAP_KEYS, batch_maps, downscale_maps, resize_maps
+from mvsa_splat.data import MAP_KEYS, batch_maps, downscale_maps, nearest_resize, resize_maps
+
+
+def masked_area_mean(mask: torch.Tensor, factor: int) -> torch.Tensor:
+    """A [H, W, 1] mask area-averaged with Splatfacto's blocks (as its resize_image)."""
+    return F.avg_pool2d(mask.permute(2, 0, 1)[None], factor, stride=factor)[0].permute(1, 2, 0)
+
 
 _D = losses.load_loss_defaults()
 REGULARISER_TERMS = ("depth", "normal", "depth_normal", "flatten")
@@ -104,9 +110,12 @@ def evaluate_sh(sh_degree: int, coeffs: torch.Tensor, means: torch.Tensor, viewm
 
         colours = spherical_harmonics(sh_degree, dirs, coeffs)
     else:
-        from gsplat.cuda._torch_impl import _spherical_harmonics
+        from gsplat.cuda._torch_impl import _eval_sh_bases_fast
 
-        colours = _spherical_harmonics(sh_degree, dirs, coeffs)
+        # only the bases of the degree in use (gsplat's torch reference pads to all K)
+        num_bases = (sh_degree + 1) ** 2
+        bases = _eval_sh_bases_fast(num_bases, F.normalize(dirs, dim=-1))  # [N, num_bases]
+        colours = (bases[..., None] * coeffs[:, :num_bases]).sum(dim=-2)  # [N, 3]
     return torch.clamp_min(colours + 0.5, 0.0)[None]
 
 
@@ -288,7 +297,8 @@ class MVSASplatfactoModel(SplatfactoModel):
         else:
             outputs["depth"] = None  # type: ignore[assignment]
         if with_normals:
-            outputs["normal"] = F.normalize(render[0, ..., 3:6], dim=-1, eps=1e-12)  # [H, W, 3]
+            normal = losses.normalise(render[0, ..., 3:6].permute(2, 0, 1).contiguous())  # [3, H, W]
+            outputs["normal"] = normal.permute(1, 2, 0)  # [H, W, 3] (a view)
         if background.shape[0] == 3 and not self.training:
             background = background.expand(H, W, 3)
         outputs.update({"rgb": rgb.squeeze(0), "accumulation": alpha.squeeze(0), "background": background})
@@ -302,13 +312,38 @@ class MVSASplatfactoModel(SplatfactoModel):
             self.step, getattr(cfg, f"{term}_weight"), getattr(cfg, f"{term}_start"), getattr(cfg, f"{term}_ramp")
         )
 
-    def _maps_at_render_size(self, maps: Dict[str, torch.Tensor], size: Tuple[int, int]) -> Dict[str, torch.Tensor]:
-        depth, normal, conf = maps["mvsa_depth"], maps["mvsa_normal"], maps["mvsa_confidence"]
+    def _priors_at_render_size(self, batch: Dict, size: Tuple[int, int]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(depth [H, W], normal [3, H, W], weight [H, W]) of the MVSA maps at the render's size:
+        area-averaged by Splatfacto's current downscale factor (else resized to match), weighted
+        by confidence and validity. Cached per training image, factor and size below full resolution
+        (the maps are fixed; the cache is at most 1/4 + 1/16 of the maps' size)."""
         factor = self._get_downscale_factor()
+        key = (int(batch["image_idx"]), factor, size) if self.training and factor > 1 and "image_idx" in batch else None
+        cache: Dict = self.__dict__.setdefault("_prior_cache", {})
+        if key is not None and key in cache:
+            return cache[key]
+        maps = batch_maps(batch, self.device)
+        if maps is None:
+            raise KeyError(
+                "mvsa-splatfacto: the batch has no MVSA maps (mvsa_depth); train with the mvsa-splatfacto "
+                "datamanager on a capture processed by `mvsa_splat precompute`, or pass --pipeline.model.regularise False"
+            )
+        depth, normal, conf = maps["mvsa_depth"], maps["mvsa_normal"], maps["mvsa_confidence"]
         if factor > 1 and depth.shape[0] // factor == size[0] and depth.shape[1] // factor == size[1]:
             depth, normal, conf = downscale_maps(depth, normal, conf, factor)
         depth, normal, conf = resize_maps(depth, normal, conf, size)
-        return {"mvsa_depth": depth, "mvsa_normal": normal, "mvsa_confidence": conf}
+        if self.config.confidence_threshold <= 0 and self.config.confidence_soft:
+            weight = conf[..., 0]  # the dataset zeroes the confidence of invalid depth
+        else:
+            weight = losses.prior_weight(depth[..., 0], conf[..., 0], self.config.confidence_threshold, self.config.confidence_soft)
+        if "mask" in batch:
+            mask = batch["mask"].float().to(self.device)
+            mask = nearest_resize(masked_area_mean(mask, factor) if factor > 1 else mask, size)[..., 0]
+            weight = weight * (mask > 0.5).to(weight.dtype)
+        priors = (depth[..., 0], normal.permute(2, 0, 1).contiguous(), weight)  # [H, W], [3, H, W], [H, W]
+        if key is not None:
+            cache[key] = priors
+        return priors
 
     def regulariser_terms(self, outputs: Dict, batch: Dict, all_terms: bool = False) -> Dict[str, torch.Tensor]:
         """Raw (unweighted) regulariser values of one render: ``depth``, ``normal``,
@@ -322,24 +357,11 @@ class MVSASplatfactoModel(SplatfactoModel):
         image_terms = [t for t in wanted if t != "flatten"]
         if not image_terms:
             return terms
-        maps = batch_maps(batch, self.device)
-        if maps is None:
-            raise KeyError(
-                "mvsa-splatfacto: the batch has no MVSA maps (mvsa_depth); train with the mvsa-splatfacto "
-                "datamanager on a capture processed by `mvsa_splat precompute`, or pass --pipeline.model.regularise False"
-            )
         size = tuple(outputs["rgb"].shape[:2])
-        maps = self._maps_at_render_size(maps, size)  # type: ignore[arg-type]
-        prior_depth = maps["mvsa_depth"][..., 0]  # [H, W]
-        prior_normal = maps["mvsa_normal"]  # [H, W, 3]
-        weight = losses.prior_weight(
-            prior_depth, maps["mvsa_confidence"][..., 0], self.config.confidence_threshold, self.config.confidence_soft
-        )
-        if "mask" in batch:
-            mask = self._downscale_if_required(batch["mask"].float()).to(self.device)[..., 0]
-            weight = weight * (mask > 0.5).to(weight.dtype)
+        prior_depth, prior_normal, weight = self._priors_at_render_size(batch, size)  # type: ignore[arg-type]
         depth = outputs["depth"][..., 0]  # [H, W]
-        normal = outputs.get("normal")  # [H, W, 3], rendered when a term needs it
+        normal = outputs.get("normal")  # rendered when a term needs it
+        normal = normal.permute(2, 0, 1) if normal is not None else None  # [3, H, W]
         if "depth" in image_terms:
             image = self.get_gt_img(batch["image"])[..., :3] if self.config.depth_loss == "edge_aware_log_l1" else None
             terms["depth"] = losses.depth_loss(

@@ -120,12 +120,17 @@ def test_depth_loss_rejects_mismatched_shapes_and_kinds():
 # ----------------------------------------------------------------------------- normals
 
 
+def _map(v: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """A constant normal map [3, H, W]."""
+    return v[:, None, None].expand(3, height, width)
+
+
 def test_normal_loss_known_values():
-    n = _unit(0.2, -0.1, -1.0).expand(6, 5, 3)
+    n = _map(_unit(0.2, -0.1, -1.0), 6, 5)
     weight = torch.ones(6, 5)
     assert losses.normal_loss(n, n, weight).item() == pytest.approx(0.0, abs=1e-6)
-    a = torch.tensor([0.0, 0.0, -1.0]).expand(6, 5, 3)
-    b = torch.tensor([1.0, 0.0, 0.0]).expand(6, 5, 3)
+    a = _map(torch.tensor([0.0, 0.0, -1.0]), 6, 5)
+    b = _map(torch.tensor([1.0, 0.0, 0.0]), 6, 5)
     # L1 = |0-1| + 0 + |-1-0| = 2, 1 - cos = 1
     assert losses.normal_loss(a, b, weight).item() == pytest.approx(3.0, rel=1e-6)
 
@@ -133,7 +138,7 @@ def test_normal_loss_known_values():
 def test_vcr_weight_falls_as_the_angle_grows():
     n = _unit(0.0, 0.0, -1.0)
     angles = [0.0, 5.0, 15.0, 30.0, 60.0, 90.0]
-    weights = [losses.vcr_weight(_rotate_about_y(n, a)[None, None], n[None, None], 0.2).item() for a in angles]
+    weights = [losses.vcr_weight(_rotate_about_y(n, a)[:, None, None], n[:, None, None], 0.2).item() for a in angles]
     assert weights[0] == pytest.approx(1.0)
     assert all(w1 > w2 for w1, w2 in zip(weights, weights[1:]))
     assert weights[-1] == pytest.approx(math.exp(-1.0 / 0.2), rel=1e-4)
@@ -145,23 +150,22 @@ def test_depth_normal_loss_of_a_plane():
     K = _K(width, height, 30.0)
     normal = _unit(0.3, -0.2, -1.0)  # OpenCV frame, facing the camera
     depth = _plane_depth(width, height, K, normal, torch.tensor([0.0, 0.0, 3.0]))
-    depth_normal = losses.normals_from_rendered_depth(depth, K)  # [H, W, 3]
-    assert depth_normal.shape == (height, width, 3)
-    inner = depth_normal[1:-1, 1:-1]
-    assert torch.allclose(inner, normal.expand_as(inner), atol=1e-4)
-    prior = normal.expand(height, width, 3)
+    depth_normal = losses.normals_from_rendered_depth(depth, K)  # [3, H, W]
+    assert depth_normal.shape == (3, height, width)
+    assert torch.allclose(depth_normal, _map(normal, height, width), atol=1e-4)
+    prior = _map(normal, height, width)
     weight = torch.ones(height, width)
     assert losses.depth_normal_loss(depth_normal, prior, weight).item() == pytest.approx(0.0, abs=1e-4)
-    tilted = _rotate_about_y(normal, 20.0).expand(height, width, 3)
+    tilted = _map(_rotate_about_y(normal, 20.0), height, width)
     plain = losses.depth_normal_loss(depth_normal, tilted, weight).item()
-    expected = float(losses.normal_error(normal[None], tilted[0, :1])[0])
+    expected = float(losses.normal_error(normal[:, None], tilted[:, 0, :1])[0])
     assert plain == pytest.approx(expected, rel=1e-3)
     # VCR: rendered Gaussian normals that disagree with the prior down-weight it
     weighted = losses.depth_normal_loss(depth_normal, tilted, weight, render_normal=prior, temperature=0.2).item()
     assert weighted == pytest.approx(plain, rel=1e-3)  # uniform weight cancels in the weighted mean
     half = prior.clone()
-    half[:, : width // 2] = _rotate_about_y(normal, 60.0)  # left half: large disagreement
-    mixed_prior = torch.where(torch.arange(width)[None, :, None] < width // 2, tilted, prior)
+    half[:, :, : width // 2] = _rotate_about_y(normal, 60.0)[:, None, None]  # left half: large disagreement
+    mixed_prior = torch.where(torch.arange(width)[None, None, :] < width // 2, tilted, prior)
     vcr = losses.depth_normal_loss(depth_normal, mixed_prior, weight, render_normal=half, temperature=0.2).item()
     unweighted = losses.depth_normal_loss(depth_normal, mixed_prior, weight).item()
     assert vcr < unweighted
@@ -171,7 +175,7 @@ def test_depth_normal_loss_has_gradients_through_depth():
     width, height = 16, 12
     K = _K(width, height, 20.0)
     depth = _plane_depth(width, height, K, _unit(0.0, 0.3, -1.0), torch.tensor([0.0, 0.0, 2.0])).requires_grad_(True)
-    prior = _unit(0.0, 0.0, -1.0).expand(height, width, 3)
+    prior = _map(_unit(0.0, 0.0, -1.0), height, width)
     loss = losses.depth_normal_loss(losses.normals_from_rendered_depth(depth, K), prior, torch.ones(height, width))
     loss.backward()
     assert depth.grad is not None and torch.isfinite(depth.grad).all() and depth.grad.abs().sum() > 0
@@ -250,7 +254,7 @@ def test_a_plane_of_gaussians_renders_the_planes_normal_and_depth():
     # expected depth composites Gaussian *centre* depths; on a tilted plane the nearer, front-most
     # Gaussians weigh more, a bias of a few percent that shrinks with the Gaussians' size
     assert rel.median() < 0.03
-    depth_normal = losses.normals_from_rendered_depth(out["depth"][..., 0], K)
+    depth_normal = losses.normals_from_rendered_depth(out["depth"][..., 0], K).permute(1, 2, 0)
     inner = covered.clone()
     inner[[0, -1], :] = False
     inner[:, [0, -1]] = False
@@ -298,3 +302,20 @@ def test_resize_maps_nearest_for_non_integer_factors():
     conf = torch.ones(3, 4, 1)
     d, _, _ = resize_maps(depth, normal, conf, (6, 8))
     assert d.shape == (6, 8, 1) and torch.equal(d[::2, ::2], depth) and torch.equal(d[1::2, 1::2], depth)
+
+
+def test_rendered_depth_normals_match_mvsa_geometry_away_from_edges():
+    """The lean normals of a rendered depth follow mvsa.geometry's convention (OpenCV, facing the
+    camera, one-sided tangents at depth edges): the same normals on a two-plane scene with a step."""
+    from mvsa.geometry import normals_from_depth
+
+    width, height = 40, 30
+    K = _K(width, height, 35.0)
+    near = _plane_depth(width, height, K, _unit(0.2, 0.1, -1.0), torch.tensor([0.0, 0.0, 2.0]))
+    far = _plane_depth(width, height, K, _unit(-0.4, 0.3, -1.0), torch.tensor([0.0, 0.0, 5.0]))
+    depth = torch.where(torch.arange(width)[None, :] < 17, near, far)
+    ours = losses.normals_from_rendered_depth(depth, K)  # [3, H, W]
+    reference = normals_from_depth(depth, K)
+    assert torch.allclose(ours, reference, atol=1e-4)
+    assert torch.allclose(ours[:, 5, 16], _unit(0.2, 0.1, -1.0), atol=1e-4)  # left of the step: own plane
+    assert torch.allclose(ours[:, 5, 17], _unit(-0.4, 0.3, -1.0), atol=1e-4)  # right of it: its own

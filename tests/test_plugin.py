@@ -130,7 +130,7 @@ def test_maps_arrive_in_nerfstudio_units_and_the_render_frame(captures):
     assert torch.allclose(batch["mvsa_depth"][..., 0], torch.from_numpy(on_disk) * scale, rtol=1e-5)
     K = camera.get_intrinsics_matrices()[0]
     truth = np.load(Path(captures["plain"]) / "ground_truth" / "depth" / f"{stem}.npy") * scale
-    from_depth = normals_from_rendered_depth(torch.from_numpy(truth).float(), K)
+    from_depth = normals_from_rendered_depth(torch.from_numpy(truth).float(), K).permute(1, 2, 0)
     valid = (from_depth.abs().sum(-1) > 0) & (batch["mvsa_depth"][..., 0] > 0)
     cos = (from_depth[valid] * batch["mvsa_normal"][valid]).sum(-1)
     assert valid.sum() > 0.5 * valid.numel()
