@@ -2,6 +2,9 @@
 # Both create .venv on first use (one pip command, so the resolver cannot upgrade numpy).
 
 PYTHON ?= python3
+# libgomp threads spin while they wait; on a busy 2-core machine that made CPU training 20x slower
+# (measured: 4.5 s vs 0.23 s per iteration). PASSIVE makes them sleep instead.
+export OMP_WAIT_POLICY ?= PASSIVE
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.mvsa-splat-installed
