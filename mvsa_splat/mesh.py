@@ -118,6 +118,11 @@ def file_frame_map(data: Path, dataparser_transform: np.ndarray, dataparser_scal
     return transform[:3], scale
 
 
+def _numpy_checkpoint_globals() -> list:
+    dtypes = [getattr(np.dtypes, name) for name in dir(np.dtypes) if name.endswith("DType")]
+    return [np.core.multiarray.scalar, np.dtype, *dtypes]
+
+
 def _rendered_views(config_path: Path, every: int, min_alpha: float, info: dict) -> Iterator[DepthView]:
     """Render the training views of a trained model, as views in the capture's frame and units."""
     import torch
@@ -127,7 +132,10 @@ def _rendered_views(config_path: Path, every: int, min_alpha: float, info: dict)
     if not config_path.is_file():
         raise MeshError(f"{config_path}: no such config; pass the config.yml that ns-train wrote")
     try:
-        _, pipeline, checkpoint, step = eval_setup(config_path, test_mode="inference")
+        # nerfstudio checkpoints hold numpy scalars, which torch>=2.6's weights-only loading refuses;
+        # allow exactly those (still no arbitrary code) instead of weights_only=False.
+        with torch.serialization.safe_globals(_numpy_checkpoint_globals()):
+            _, pipeline, checkpoint, step = eval_setup(config_path, test_mode="inference")
     except KeyError as err:
         raise MeshError(f"{config_path}: unknown method {err}; is the mvsa-splat plugin installed (pip install -e .)?") from err
     outputs = pipeline.datamanager.train_dataparser_outputs
