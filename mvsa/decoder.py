@@ -9,7 +9,7 @@ Heads return raw logits; the model maps depth logits to metres and sky logits th
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -79,8 +79,7 @@ def _run_head(head: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     size = (int(x.shape[-2] * scale), int(x.shape[-1] * scale))
     if size != tuple(x.shape[-2:]):
         x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
-    x = head[3](head[2](x))
-    return head[4](x)
+    return head[4](head[3](head[2](x)))
 
 
 class DPTHead(nn.Module):
@@ -109,10 +108,22 @@ class DPTHead(nn.Module):
         self.output_convs = nn.ModuleList([_head(features, head_features, s) for s in scales])
         self.sky_convs = nn.ModuleList([_head(features, head_features, s) for s in scales])
 
-    def forward(self, feats: Sequence[tuple[torch.Tensor, torch.Tensor]], patch_h: int, patch_w: int) -> dict[str, torch.Tensor]:
+    def forward(
+        self,
+        feats: Sequence[tuple[torch.Tensor, torch.Tensor]],
+        patch_h: int,
+        patch_w: int,
+        heads: Collection[str] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Raw logits ``log_depth_pred_s{i}_b1hw`` / ``sky_pred_s{i}_b1hw`` (i = 0..3).
+
+        ``heads`` limits the outputs computed (None: all eight), e.g. a cascade's intermediate
+        pass needs only ``log_depth_pred_s0_b1hw``.
+        """
         layers = []
         for i, (tokens, _cls) in enumerate(feats):
-            x = tokens.permute(0, 2, 1).reshape(tokens.shape[0], tokens.shape[-1], patch_h, patch_w)
+            # [B, N, C] -> [B, C, h, w] as a channels-last view (no copy; faster convs on CPU)
+            x = tokens.reshape(tokens.shape[0], patch_h, patch_w, tokens.shape[-1]).permute(0, 3, 1, 2)
             layers.append(self.resize_layers[i](self.projects[i](x)))
         s = self.scratch
         l1, l2, l3, l4 = s.layer1_rn(layers[0]), s.layer2_rn(layers[1]), s.layer3_rn(layers[2]), s.layer4_rn(layers[3])
@@ -122,8 +133,9 @@ class DPTHead(nn.Module):
         path1 = s.refinenet1(path2, l1)
         paths = [path1, path2, path3, path4]
         out: dict[str, torch.Tensor] = {}
-        for i, p in enumerate(paths):
-            out[f"log_depth_pred_s{i}_b1hw"] = _run_head(self.output_convs[i], p)
-        for i, p in enumerate(paths):
-            out[f"sky_pred_s{i}_b1hw"] = _run_head(self.sky_convs[i], p)
+        for name, head_list in (("log_depth_pred", self.output_convs), ("sky_pred", self.sky_convs)):
+            for i, p in enumerate(paths):
+                key = f"{name}_s{i}_b1hw"
+                if heads is None or key in heads:
+                    out[key] = _run_head(head_list[i], p).contiguous()
         return out

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import warnings
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -210,6 +211,29 @@ def _check_finite(t: torch.Tensor, name: str) -> None:
         raise MVSAInputError(f"{name} contains NaN or infinite values")
 
 
+_WARNED_CPU_BF16 = False
+
+
+def cpu_has_native_bf16() -> bool:
+    """Whether oneDNN has native bf16 kernels here (AVX512-BF16 / AMX); False on AVX2-only CPUs."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def _warn_if_slow_cpu_bf16() -> None:
+    global _WARNED_CPU_BF16
+    if not _WARNED_CPU_BF16 and not cpu_has_native_bf16():
+        _WARNED_CPU_BF16 = True
+        warnings.warn(
+            "precision='bf16' on a CPU without native bf16 support (no AVX512-BF16/AMX): matmuls and "
+            "convolutions are emulated and run several times slower than fp32; use fp32 here",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
 def _inverse_pose(world_T_cam: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """cam_T_world inverted in float64 (from the caller's precision), then cast, as the official
     dataset computes it."""
@@ -322,6 +346,7 @@ class MVSA(nn.Module):
         src_matching_feats: torch.Tensor | None = None,
         return_mask: bool = True,
         return_intermediates: bool = False,
+        heads: str = "all",
     ) -> dict[str, Any]:
         """One pass of the network (the official ``DepthModel.forward`` without refinement).
 
@@ -332,7 +357,11 @@ class MVSA(nn.Module):
         ``min_depth``/``max_depth`` [B, 1, 1, 1], ``depth_planes_bd``, ``cost_volume_bdhw``,
         and the features used (``mono_feats``, ``ref_matching_feats``, ``src_matching_feats``);
         with ``return_intermediates`` also ``cv_feats`` (the 4 CV-ViT (tokens, cls) pairs).
+        ``heads="depth_s0"`` runs only the full-resolution depth head (enough for the cascade's
+        intermediate passes); "all" runs the 4 depth and 4 sky heads.
         """
+        if heads not in ("all", "depth_s0"):
+            raise ValueError(f"heads must be 'all' or 'depth_s0', got {heads!r}")
         B, M = inputs.batch_size, inputs.num_sources
         H, W = self.resolution
         if inputs.ref_image is not None and tuple(inputs.ref_image.shape[-2:]) != (H, W):
@@ -380,17 +409,20 @@ class MVSA(nn.Module):
             )
 
         cv_feats = self.cost_volume_net(cost_volume.to(self._compute_dtype(cost_volume)), mono_feats)
-        raw = self.depth_decoder(cv_feats, H // 16, W // 16)
+        raw = self.depth_decoder(cv_feats, H // 16, W // 16, None if heads == "all" else {"log_depth_pred_s0_b1hw"})
 
         out: dict[str, Any] = {}
         with torch.autocast(device_type, enabled=False):
             for i in range(4):
+                if f"log_depth_pred_s{i}_b1hw" not in raw:
+                    continue
                 logits = raw[f"log_depth_pred_s{i}_b1hw"].float()
                 log_depth = torch.log(min_depth) + torch.log(max_depth / min_depth) * torch.sigmoid(logits)
                 out[f"log_depth_pred_s{i}_b1hw"] = log_depth
                 out[f"depth_pred_s{i}_b1hw"] = torch.exp(log_depth)
             for i in range(4):
-                out[f"sky_pred_s{i}_b1hw"] = torch.sigmoid(raw[f"sky_pred_s{i}_b1hw"].float())
+                if f"sky_pred_s{i}_b1hw" in raw:
+                    out[f"sky_pred_s{i}_b1hw"] = torch.sigmoid(raw[f"sky_pred_s{i}_b1hw"].float())
         out["lowest_cost_bhw"] = lowest_cost
         out["overall_mask_bhw"] = overall_mask
         out["min_depth"] = min_depth
@@ -520,6 +552,9 @@ class MVSA(nn.Module):
             ref_matching_feats / src_matching_feats / mono_feats: precomputed features
                 ([B, C, h/4, w/4], [B, M, C, ...], ``mono_features`` output) or None.
             precision: "fp32" or "bf16" (autocast for the networks; geometry stays fp32).
+                On CPUs without native bf16 (e.g. AVX2 only) bf16 is several times slower.
+            return_intermediates: keep every pass's features and all heads in ``outputs``
+                (otherwise intermediate passes carry only the full-resolution depth).
         """
         unbatched = False
         ref_image = _to_tensor(ref_image, "ref_image")
@@ -537,6 +572,8 @@ class MVSA(nn.Module):
         self._check_predict_shapes(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K)
         if precision not in ("fp32", "bf16"):
             raise MVSAInputError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
+        if precision == "bf16" and self.device.type == "cpu":
+            _warn_if_slow_cpu_bf16()
         h, w = ref_image.shape[-2:]
         B = ref_image.shape[0]
 
@@ -554,10 +591,12 @@ class MVSA(nn.Module):
         ranges = []
         with autocast:
             for p in range(num_refinements + 1):
+                last = p == num_refinements
                 out = self(
                     inputs, min_depth, max_depth,
                     mono_feats=mono_feats, ref_matching_feats=ref_matching_feats, src_matching_feats=src_matching_feats,
                     return_intermediates=return_intermediates,
+                    heads="all" if last or return_intermediates else "depth_s0",
                 )
                 mono_feats = out.pop("mono_feats")
                 ref_matching_feats = out.pop("ref_matching_feats")
@@ -568,6 +607,8 @@ class MVSA(nn.Module):
                     out["src_matching_feats"] = src_matching_feats
                 passes.append(out)
                 ranges.append((out["min_depth"].reshape(B), out["max_depth"].reshape(B)))
+                # the encoders have run: later passes need only their features
+                inputs = dataclasses.replace(inputs, ref_image=None, src_images=None)
                 if p < num_refinements:
                     with torch.autocast(device_type, enabled=False):
                         min_depth, max_depth = refine_depth_range(out["depth_pred_s0_b1hw"], out["min_depth"], out["max_depth"])
@@ -631,9 +672,10 @@ def build_model(
         kind: "hero" or "dot" (architecture read from ``configs/mvsa_<kind>.yaml``).
         resolution: model input (H, W); None keeps the config's (480x640 for both kinds).
         device: where parameters and buffers live.
-        init: "random" (PyTorch default initialisation), or "empty": parameters allocated but
-            not initialised (built on the meta device, then ``to_empty``), for loading weights
-            right after without a second copy in memory (use ``load_state_dict(..., assign=True)``).
+        init: "random" (PyTorch default initialisation); "empty": parameters allocated but not
+            initialised (built on the meta device, then ``to_empty``); "meta": parameters left on
+            the meta device (no memory at all), buffers computed. The last two are for loading
+            weights right after with ``load_state_dict(..., assign=True)`` (one copy in memory).
     """
     if config is None:
         if kind not in ("hero", "dot"):
@@ -645,13 +687,19 @@ def build_model(
         with torch.device(device):
             model = MVSA(config)
         return model.eval()
-    if init == "empty":
+    if init in ("empty", "meta"):
         with torch.device("meta"):
             model = MVSA(config)
-        model = model.to_empty(device=device)
+        if init == "empty":
+            model = model.to_empty(device=device)
+        else:  # buffers real, parameters left on the meta device
+            for module in model.modules():
+                for name, buf in module._buffers.items():
+                    if buf is not None:
+                        module._buffers[name] = torch.empty_like(buf, device=device)
         model.reset_buffers()
         return model.eval()
-    raise ValueError(f"init must be 'random' or 'empty', got {init!r}")
+    raise ValueError(f"init must be 'random', 'empty' or 'meta', got {init!r}")
 
 
 def num_parameters(model: nn.Module) -> int:

@@ -7,6 +7,7 @@ given depth ranges, precomputed features, precision/dtype, and clear errors for 
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -159,7 +160,9 @@ def test_precomputed_features_give_the_same_depth(tiny):
 def test_precision_and_dtype(tiny):
     ref, src, K, ref_pose, src_pose = scene(7)
     fp32 = tiny.predict(ref, src, K, ref_pose, src_pose)
-    bf16 = tiny.predict(ref, src, K, ref_pose, src_pose, precision="bf16")
+    with warnings.catch_warnings():  # slow-CPU-bf16 warning on AVX2-only machines
+        warnings.simplefilter("ignore", RuntimeWarning)
+        bf16 = tiny.predict(ref, src, K, ref_pose, src_pose, precision="bf16")
     assert bf16.depth.dtype == torch.float32
     rel = (bf16.depth - fp32.depth).abs() / fp32.depth
     assert float(rel.median()) < 0.05

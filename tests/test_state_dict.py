@@ -89,6 +89,17 @@ def test_unsupported_resolutions_are_refused(resolution):
         mvsa.build_model("dot", resolution, init="empty")
 
 
+def test_meta_init_allocates_no_parameters_and_loads_by_assignment():
+    model = mvsa.build_model("dot", (480, 640), init="meta")
+    assert all(p.device.type == "meta" for p in model.parameters())
+    assert all(b.device.type == "cpu" for b in model.buffers())
+    assert float(model.cost_volume.backprojector.pix_coords_13N[0, 0, 1]) == 1.5
+    part = {k: torch.zeros(v.shape) for k, v in model.state_dict().items() if k.startswith("matching_model.net.8")}
+    result = model.load_state_dict(part, strict=False, assign=True)
+    assert not result.unexpected_keys and "matching_model.net.8.weight" not in result.missing_keys
+    assert model.matching_model.net[8].weight.device.type == "cpu"
+
+
 def test_unknown_kind_is_refused():
     with pytest.raises(ValueError, match="hero"):
         mvsa.build_model("giant", init="empty")

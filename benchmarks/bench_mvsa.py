@@ -1,0 +1,197 @@
+"""Seconds per reference frame and peak RSS of MVSA inference (hero and dot, both passes).
+
+    .venv/bin/python benchmarks/bench_mvsa.py                      # hero + dot, fp32 + bf16, CPU
+    .venv/bin/python benchmarks/bench_mvsa.py --kinds hero --precisions fp32 --repeats 3
+    .venv/bin/python benchmarks/bench_mvsa.py --devices cpu cuda   # cuda when available
+
+One frame = what the official test path does per reference frame: matching features of the
+reference and its 7 sources, the mono ViT, then two passes (heuristic range + one refinement)
+of cost volume, cost-volume ViT and DPT head; 640x480. Inputs are the recorded parity scene
+(../shared/parity/hero_A.npz); weights are the parity recipe's, saved once to a temporary
+checkpoint and loaded with ``mvsa.load_model`` as a user would (random init without ../shared).
+Each configuration runs in its own process, so peak RSS is per configuration: ``load`` is the
+peak after building and filling the model, ``peak`` the peak including inference.
+The official code on this 2-core machine class: hero 16.1-16.5 s, dot 8.5-8.8 s, 2.47 GB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "parity"
+
+
+def peak_rss_gb() -> float:
+    """This process's peak RSS (VmHWM; ru_maxrss would include the parent's peak after spawn)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024**2  # KiB -> GiB
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+
+
+def load_inputs(device, num_sources: int):
+    import numpy as np
+    import torch
+
+    fixture = SHARED / "hero_A.npz"
+    if fixture.is_file():
+        with np.load(fixture) as d:
+            mean = np.array([0.485, 0.456, 0.406], np.float32).reshape(3, 1, 1)
+            std = np.array([0.229, 0.224, 0.225], np.float32).reshape(3, 1, 1)
+            to_u8 = lambda x: torch.from_numpy(np.clip(np.rint((x * std + mean) * 255), 0, 255).astype(np.uint8))  # noqa: E731
+            ref, src = to_u8(d["image_b3hw"]), to_u8(d["src_image_bm3hw"])[:, :num_sources]
+            K = torch.from_numpy(d["K_b44"][:, :3, :3])
+            ref_pose = torch.from_numpy(d["world_T_cam_b44"])
+            src_pose = torch.from_numpy(d["src_world_T_cam_bm44"])[:, :num_sources]
+        source = "parity scene hero_A"
+    else:
+        g = torch.Generator().manual_seed(0)
+        ref = torch.randint(0, 256, (1, 3, 480, 640), dtype=torch.uint8, generator=g)
+        src = torch.randint(0, 256, (1, num_sources, 3, 480, 640), dtype=torch.uint8, generator=g)
+        K = torch.tensor([[[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]])
+        ref_pose = torch.eye(4)[None]
+        src_pose = torch.eye(4).repeat(1, num_sources, 1, 1)
+        src_pose[0, :, 0, 3] = torch.linspace(0.1, 0.3, num_sources)
+        source = "random images (no ../shared)"
+    return [t.to(device) for t in (ref, src, K, ref_pose, src_pose)], source
+
+
+def parity_checkpoint(kind: str, directory: Path) -> Path | None:
+    """The parity recipe's weights saved as a checkpoint (so workers load them the user's way)."""
+    fill_path = SHARED / "fill_weights.py"
+    if not fill_path.is_file():
+        return None
+    import torch
+
+    import mvsa
+    from mvsa.checkpoint import save_model
+
+    spec = importlib.util.spec_from_file_location("mvsa_parity_fill_weights", fill_path)
+    fill = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fill)
+    model = mvsa.build_model(kind, (480, 640), init="empty")
+    own = model.state_dict()
+    state = fill.fill_state_dict(fill.read_manifest(SHARED / f"{kind}_state_dict.tsv"))
+    model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False, assign=True)
+    with torch.no_grad():
+        return save_model(model, directory / f"{kind}_parity.ckpt")
+
+
+def build(kind: str, device: str, checkpoint: str | None):
+    import torch
+
+    import mvsa
+
+    if checkpoint:
+        return mvsa.load_model(checkpoint, device=device), "parity recipe (mvsa.load_model)"
+    with torch.device("cpu"):
+        model = mvsa.build_model(kind, (480, 640), init="random")
+    return model.to(device).eval(), "random init"
+
+
+def worker(kind: str, precision: str, device: str, repeats: int, threads: int, num_sources: int,
+           checkpoint: str | None) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    start_rss = peak_rss_gb()  # after import torch (imported at the top of this function)
+    t0 = time.perf_counter()
+    model, weights = build(kind, device, checkpoint)
+    load_s = time.perf_counter() - t0
+    load_rss = peak_rss_gb()
+    args, source = load_inputs(device, num_sources)
+
+    def sync():
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+
+    times, pred = [], None
+    for _ in range(repeats):
+        sync()
+        t = time.perf_counter()
+        pred = model.predict(*args, num_refinements=1, precision=precision)
+        sync()
+        times.append(time.perf_counter() - t)
+    depth = pred.depth.float().cpu()
+    result = {
+        "kind": kind, "precision": precision, "device": device, "threads": threads, "sources": num_sources,
+        "seconds": times, "load_s": load_s, "load_rss_gb": load_rss, "peak_rss_gb": peak_rss_gb(),
+        "import_rss_gb": start_rss,
+        "weights": weights, "inputs": source, "depth_median": float(depth.median()),
+        "load_avg": os.getloadavg()[0],
+    }
+    if precision != "fp32":  # accuracy against fp32 on the same inputs
+        ref = model.predict(*args, num_refinements=1, precision="fp32").depth.float().cpu()
+        result["median_rel_diff_vs_fp32"] = float(((depth - ref).abs() / ref).median())
+    if device.startswith("cuda"):
+        result["cuda_peak_gb"] = torch.cuda.max_memory_allocated() / 1024**3
+    return result
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--kinds", nargs="+", default=["hero", "dot"], choices=["hero", "dot"])
+    parser.add_argument("--precisions", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
+    parser.add_argument("--devices", nargs="+", default=None, help="default: cpu, plus cuda when available")
+    parser.add_argument("--repeats", type=int, default=2, help="frames timed per configuration")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
+    parser.add_argument("--sources", type=int, default=7)
+    parser.add_argument("--worker", nargs=3, metavar=("KIND", "PRECISION", "DEVICE"), help=argparse.SUPPRESS)
+    parser.add_argument("--checkpoint", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+
+    if args.worker:
+        kind, precision, device = args.worker
+        result = worker(kind, precision, device, args.repeats, args.threads, args.sources, args.checkpoint)
+        print(json.dumps(result))
+        return
+
+    devices = args.devices
+    if devices is None:
+        import torch
+
+        devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    print(f"# MVSA benchmark: 640x480, {args.sources} sources, 2 passes, {args.threads} CPU threads, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    print(f"{'model':6s} {'prec':5s} {'device':6s} {'s/frame (min)':>13s} {'all runs':>18s} "
+          f"{'load RSS':>9s} {'peak RSS':>9s}  notes")
+    env = {**os.environ, "PYTHONPATH": str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    tmp = tempfile.TemporaryDirectory(prefix="bench_mvsa_")
+    checkpoints = {kind: parity_checkpoint(kind, Path(tmp.name)) for kind in args.kinds}
+    for device in devices:
+        for kind in args.kinds:
+            for precision in args.precisions:
+                cmd = [sys.executable, __file__, "--worker", kind, precision, device, "--repeats", str(args.repeats),
+                       "--threads", str(args.threads), "--sources", str(args.sources)]
+                if checkpoints[kind] is not None:
+                    cmd += ["--checkpoint", str(checkpoints[kind])]
+                proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                if proc.returncode != 0:
+                    print(f"{kind:6s} {precision:5s} {device:6s} FAILED: {proc.stderr.strip().splitlines()[-1:]}")
+                    continue
+                r = json.loads(proc.stdout.strip().splitlines()[-1])
+                notes = [r["weights"], f"load {r['load_s']:.1f} s", f"RSS after import torch {r['import_rss_gb']:.2f}G",
+                         f"loadavg {r['load_avg']:.1f}"]
+                if "median_rel_diff_vs_fp32" in r:
+                    notes.append(f"median |d - d_fp32| / d_fp32 = {100 * r['median_rel_diff_vs_fp32']:.3f} %")
+                if "cuda_peak_gb" in r:
+                    notes.append(f"cuda peak {r['cuda_peak_gb']:.2f} GB")
+                runs = ", ".join(f"{s:.2f}" for s in r["seconds"])
+                print(f"{kind:6s} {precision:5s} {device:6s} {min(r['seconds']):13.2f} {runs:>18s} "
+                      f"{r['load_rss_gb']:8.2f}G {r['peak_rss_gb']:8.2f}G  {'; '.join(notes)}", flush=True)
+    tmp.cleanup()
+
+
+if __name__ == "__main__":
+    main()
