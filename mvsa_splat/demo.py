@@ -41,7 +41,7 @@ class DemoConfig:
     """Image width of the synthetic capture."""
     height: int = 144
     """Image height of the synthetic capture."""
-    iterations: int = 1500
+    iterations: int = 1200
     """Training iterations of each Splatfacto run (same schedule for both)."""
     max_depth: float = 8.0
     """Max depth fused into every mesh (capture units). The paper's 3.5 m (ScanNet) would drop the far
