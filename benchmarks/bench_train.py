@@ -75,7 +75,7 @@ def _synthesize(cfg: BenchConfig) -> Path:
     return root
 
 
-def _planesweep_maps(root: Path) -> Optional[Path]:
+def _planesweep_maps(root: Path, width: int, height: int) -> Optional[Path]:
     output = root / "mvsa_planesweep"
     if (output / "mvsa_index.json").is_file() and len(list((output / "depth").glob("*.npy"))) > 0:
         return output
@@ -85,7 +85,9 @@ def _planesweep_maps(root: Path) -> Optional[Path]:
         print(f"planesweep maps skipped: {error}")
         return None
     tick = time.perf_counter()
-    run_precompute(PrecomputeConfig(data=root, model="planesweep", output=output, progress=False))
+    # the capture's own size (sides rounded up to the network's multiple of 32), not 640x480
+    size = f"{-(-width // 32) * 32}x{-(-height // 32) * 32}"
+    run_precompute(PrecomputeConfig(data=root, model="planesweep", output=output, resolution=size, progress=False))
     print(f"planesweep precompute: {time.perf_counter() - tick:.1f} s")
     return output
 
@@ -191,7 +193,7 @@ def main(cfg: BenchConfig) -> dict:
     oracle = write_maps_from_ground_truth(root, cfg.noise, cfg.normal_noise_deg, seed=cfg.seed, output=root / "mvsa_oracle")
     runs = {"splatfacto": (None, False), "mvsa (true+noise)": (oracle, True)}
     if cfg.planesweep:
-        sweep = _planesweep_maps(root)
+        sweep = _planesweep_maps(root, cfg.width, cfg.height)
         if sweep is not None:
             runs["mvsa (planesweep)"] = (sweep, True)
     trainers = {name: _trainer(cfg, root, maps, reg, name.split(" ")[0] + str(i)) for i, (name, (maps, reg)) in enumerate(runs.items())}
