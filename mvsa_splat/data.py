@@ -31,6 +31,8 @@ from nerfstudio.data.datasets.base_dataset import InputDataset
 
 MAP_KEYS = ("mvsa_depth", "mvsa_normal", "mvsa_confidence")
 NormalFrame = Literal["opencv", "opengl"]
+RENDER_NORMAL_FRAME: NormalFrame = "opencv"
+"""The camera frame MVSASplatfactoModel renders Gaussian normals in (gsplat's view matrices)."""
 
 
 class MissingMVSAMapsError(FileNotFoundError):
@@ -243,8 +245,6 @@ class MVSADatamanagerConfig(FullImageDatamanagerConfig):
     require_maps: bool = True
     """Refuse to train when a training view has no MVSA depth (set False automatically when the
     model does not regularise, i.e. --pipeline.model.regularise False)."""
-    normal_frame: NormalFrame = "opencv"
-    """Camera frame the model renders normals in; the maps (OpenCV on disk) are converted to it."""
 
 
 class MVSADatamanager(FullImageDatamanager[MVSADataset]):
@@ -270,7 +270,7 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
             scale_factor=self.config.camera_res_scale_factor,
             maps_dir=maps_dir if maps_dir.is_dir() or require else None,
             depth_scale=self.depth_scale,
-            normal_frame=self.config.normal_frame,
+            normal_frame=RENDER_NORMAL_FRAME,
             require_maps=require,
         )
 
