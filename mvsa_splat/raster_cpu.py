@@ -185,6 +185,8 @@ class _TileComposite(torch.autograd.Function):
         steps = []
         for k0 in range(0, int(plan.counts.max()) if T else 0, plan.chunk):
             active = torch.nonzero((plan.counts > k0) & (t_raw > T_MIN).any(dim=1)).squeeze(1)
+            if active.numel() == 0:
+                break  # every tile is out of Gaussians or saturated: later chunks have none either
             for a in active.split(plan.tile_batch):
                 ids = plan.table[a, k0 : k0 + plan.chunk]
                 t_in, t_raw_in = trans[a], t_raw[a]

@@ -279,3 +279,19 @@ def test_get_rasterization_picks_ours_without_a_working_gsplat_cuda():
         import gsplat
 
         assert get_rasterization("cuda:0") is gsplat.rasterization
+
+
+def test_tiles_that_saturate_in_the_first_chunk_end_cleanly():
+    """More Gaussians on a tile than one chunk holds, all opaque: every pixel stops in the first
+    chunk, so no tile is left for the next one (this once crashed on an empty tile batch)."""
+    n = 80
+    z = torch.linspace(2.0, 3.0, n, dtype=torch.float64)
+    means = torch.stack([torch.zeros(n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64), z], -1)
+    view, K = _camera(torch.float64)
+    quats = torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64).repeat(n, 1)
+    scales = torch.full((n, 3), 5.0, dtype=torch.float64)  # each covers the whole image
+    colors = torch.rand(n, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0)).requires_grad_(True)
+    out, alpha, _ = rasterization(means, quats, scales, torch.full((n,), 0.99, dtype=torch.float64), colors, view, K, W, H)
+    assert torch.isfinite(out).all() and float(alpha[0, H // 2, W // 2, 0]) > 0.98
+    out.sum().backward()
+    assert colors.grad is not None and float(colors.grad[40:].abs().sum()) == 0.0  # stopped long before these
