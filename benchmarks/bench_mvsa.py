@@ -10,7 +10,9 @@ of cost volume, cost-volume ViT and DPT head; 640x480. Inputs are the recorded p
 (../shared/parity/hero_A.npz); weights are the parity recipe's, saved once to a temporary
 checkpoint and loaded with ``mvsa.load_model`` as a user would (random init without ../shared).
 Each configuration runs in its own process, so peak RSS is per configuration: ``load`` is the
-peak after building and filling the model, ``peak`` the peak including inference.
+peak after loading the model (weights are memory-mapped: they become resident during the first
+frame), ``peak`` the peak including inference; ``cpu`` is the process CPU time per frame (all
+threads), which is less sensitive than wall time to other processes on a shared machine.
 The official code on this 2-core machine class: hero 16.1-16.5 s, dot 8.5-8.8 s, 2.47 GB.
 """
 
@@ -116,17 +118,18 @@ def worker(kind: str, precision: str, device: str, repeats: int, threads: int, n
         if device.startswith("cuda"):
             torch.cuda.synchronize()
 
-    times, pred = [], None
+    times, cpu_times, pred = [], [], None
     for _ in range(repeats):
         sync()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         pred = model.predict(*args, num_refinements=1, precision=precision)
         sync()
         times.append(time.perf_counter() - t)
+        cpu_times.append(time.process_time() - c)
     depth = pred.depth.float().cpu()
     result = {
         "kind": kind, "precision": precision, "device": device, "threads": threads, "sources": num_sources,
-        "seconds": times, "load_s": load_s, "load_rss_gb": load_rss, "peak_rss_gb": peak_rss_gb(),
+        "seconds": times, "cpu_seconds": cpu_times, "load_s": load_s, "load_rss_gb": load_rss, "peak_rss_gb": peak_rss_gb(),
         "import_rss_gb": start_rss,
         "weights": weights, "inputs": source, "depth_median": float(depth.median()),
         "load_avg": os.getloadavg()[0],
@@ -181,8 +184,8 @@ def main(argv: list[str] | None = None) -> None:
                     print(f"{kind:6s} {precision:5s} {device:6s} FAILED: {proc.stderr.strip().splitlines()[-1:]}")
                     continue
                 r = json.loads(proc.stdout.strip().splitlines()[-1])
-                notes = [r["weights"], f"load {r['load_s']:.1f} s", f"RSS after import torch {r['import_rss_gb']:.2f}G",
-                         f"loadavg {r['load_avg']:.1f}"]
+                notes = [f"cpu {min(r['cpu_seconds']):.1f} s/frame", r["weights"], f"load {r['load_s']:.1f} s",
+                         f"RSS after import torch {r['import_rss_gb']:.2f}G", f"loadavg {r['load_avg']:.1f}"]
                 if "median_rel_diff_vs_fp32" in r:
                     notes.append(f"median |d - d_fp32| / d_fp32 = {100 * r['median_rel_diff_vs_fp32']:.3f} %")
                 if "cuda_peak_gb" in r:

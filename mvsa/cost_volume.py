@@ -20,6 +20,8 @@ Submodule and buffer names follow the official state dict: ``linear_ramp_1d11``,
 
 from __future__ import annotations
 
+import threading
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -181,6 +183,54 @@ def _normalise_over_sources(x_bk: torch.Tensor) -> torch.Tensor:
     return x_bk / peak
 
 
+def _run_chunks(sweep, chunks: list[tuple[int, int, int, int]], state: dict, device: torch.device) -> None:
+    """Run ``sweep(*chunk, state)`` over all chunks.
+
+    On CPU with several torch threads the chunks are shared out to as many Python threads, each
+    running its ops single-threaded (torch releases the GIL inside ops). A sweep is thousands of
+    small ops; with intra-op parallelism every one of them ends in an OpenMP barrier, which
+    costs ~1 ms as soon as another process holds a core (measured: 120 s instead of 3 s per pass
+    on a loaded 2-core machine). Chunks are independent and write disjoint outputs, so results
+    do not depend on the thread count.
+    """
+    workers = torch.get_num_threads() if device.type == "cpu" else 1
+    workers = min(workers, len(chunks))
+    if workers <= 1:
+        for chunk in chunks:
+            sweep(*chunk, state)
+        return
+    grad_enabled, inference = torch.is_grad_enabled(), torch.is_inference_mode_enabled()
+    queue = list(reversed(chunks))
+    lock = threading.Lock()
+    errors: list[BaseException] = []
+
+    def worker() -> None:
+        local = {**state, "buffers": {}}  # scratch buffers are per thread
+        try:
+            with torch.inference_mode(inference), torch.set_grad_enabled(grad_enabled):
+                while not errors:
+                    with lock:
+                        if not queue:
+                            return
+                        chunk = queue.pop()
+                    sweep(*chunk, local)
+        except BaseException as e:  # re-raised in the calling thread
+            errors.append(e)
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        threads = [threading.Thread(target=worker, name=f"mvsa-sweep-{i}", daemon=True) for i in range(workers)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        torch.set_num_threads(previous)
+    if errors:
+        raise errors[0]
+
+
 class CostVolume(nn.Module):
     """Shared plane-sweep machinery. Subclasses reduce the per-source matches of a chunk."""
 
@@ -263,29 +313,29 @@ class CostVolume(nn.Module):
         volume = cur_feats.new_empty(B, D, N)
         mask_out = torch.zeros(B, N, dtype=torch.bool, device=cur_feats.device) if return_mask and self.returns_mask else None
         d_step, n_step = self._chunks(B, K, N)
-        for d0 in range(0, D, d_step):
-            d1 = min(D, d0 + d_step)
-            dc = d1 - d0
+        chunks = [(d0, min(D, d0 + d_step), n0, min(N, n0 + n_step)) for d0 in range(0, D, d_step) for n0 in range(0, N, n_step)]
+
+        def sweep(d0: int, d1: int, n0: int, n1: int, local: dict) -> None:
+            dc, n = d1 - d0, n1 - n0
             planes_c = planes[:, d0:d1]  # [B, dc]
-            for n0 in range(0, N, n_step):
-                n1 = min(N, n0 + n_step)
-                n = n1 - n0
-                # Reference-camera points on the planes, projected into every source (the
-                # official op order: homogeneous points through P[:3] = (K @ src_T_cur)[:3]).
-                points = rays[:, :, None, n0:n1] * planes_c[:, None, :, None]  # [B, 3, dc, n]
-                points_h = torch.cat([points, torch.ones_like(points[:, :1])], dim=1).view(B, 1, 4, dc * n)
-                cam = torch.matmul(proj, points_h).view(B, K, 3, dc, n)
-                u, v, z_eps = self.projector.divide(cam, dim=2)  # [B, K, dc, n] each
-                grid = torch.stack([2 * u * uv_scale[0] - 1, 2 * v * uv_scale[1] - 1], dim=-1)
-                warped = F.grid_sample(
-                    src_flat, grid.view(B * K, 1, dc * n, 2), mode="bilinear", padding_mode="zeros", align_corners=False
-                ).view(B, K, C, dc, n)
-                valid = z_eps > 0  # [B, K, dc, n]
-                volume[:, d0:d1, n0:n1] = self._reduce(state, warped, valid, z_eps, points, (n0, n1), (d0, d1))
-                if mask_out is not None and d1 == D:
-                    u_l, v_l = u[:, :, -1], v[:, :, -1]
-                    in_bounds = (u_l > 2) & (u_l < W - 2) & (v_l > 2) & (v_l < H - 2)
-                    mask_out[:, n0:n1] = valid[:, :, -1].any(dim=1) & in_bounds.any(dim=1)
+            # Reference-camera points on the planes, projected into every source (the official
+            # op order: homogeneous points through P[:3] = (K @ src_T_cur)[:3]).
+            points = rays[:, :, None, n0:n1] * planes_c[:, None, :, None]  # [B, 3, dc, n]
+            points_h = torch.cat([points, torch.ones_like(points[:, :1])], dim=1).view(B, 1, 4, dc * n)
+            cam = torch.matmul(proj, points_h).view(B, K, 3, dc, n)
+            u, v, z_eps = self.projector.divide(cam, dim=2)  # [B, K, dc, n] each
+            grid = torch.stack([2 * u * uv_scale[0] - 1, 2 * v * uv_scale[1] - 1], dim=-1)
+            warped = F.grid_sample(
+                src_flat, grid.view(B * K, 1, dc * n, 2), mode="bilinear", padding_mode="zeros", align_corners=False
+            ).view(B, K, C, dc, n)
+            valid = z_eps > 0  # [B, K, dc, n]
+            volume[:, d0:d1, n0:n1] = self._reduce(local, warped, valid, z_eps, points, (n0, n1), (d0, d1))
+            if mask_out is not None and d1 == D:
+                u_l, v_l = u[:, :, -1], v[:, :, -1]
+                in_bounds = (u_l > 2) & (u_l < W - 2) & (v_l > 2) & (v_l < H - 2)
+                mask_out[:, n0:n1] = valid[:, :, -1].any(dim=1) & in_bounds.any(dim=1)
+
+        _run_chunks(sweep, chunks, state, cur_feats.device)
 
         volume = volume.view(B, D, H, W)
         best = volume.argmax(dim=1)  # [B, H, W]

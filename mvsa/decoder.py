@@ -127,15 +127,22 @@ class DPTHead(nn.Module):
             layers.append(self.resize_layers[i](self.projects[i](x)))
         s = self.scratch
         l1, l2, l3, l4 = s.layer1_rn(layers[0]), s.layer2_rn(layers[1]), s.layer3_rn(layers[2]), s.layer4_rn(layers[3])
+        del layers
         path4 = s.refinenet4(l4, size=tuple(l3.shape[2:]))
         path3 = s.refinenet3(path4, l3, size=tuple(l2.shape[2:]))
         path2 = s.refinenet2(path3, l2, size=tuple(l1.shape[2:]))
         path1 = s.refinenet1(path2, l1)
+        del l1, l2, l3, l4
         paths = [path1, path2, path3, path4]
+        del path1, path2, path3, path4
         out: dict[str, torch.Tensor] = {}
-        for name, head_list in (("log_depth_pred", self.output_convs), ("sky_pred", self.sky_convs)):
-            for i, p in enumerate(paths):
+        for i in range(4):  # finest first, each path freed once its heads have run
+            path = paths[i]
+            paths[i] = None
+            for name, head_list in (("log_depth_pred", self.output_convs), ("sky_pred", self.sky_convs)):
                 key = f"{name}_s{i}_b1hw"
                 if heads is None or key in heads:
-                    out[key] = _run_head(head_list[i], p).contiguous()
-        return out
+                    out[key] = _run_head(head_list[i], path).contiguous()
+            del path
+        # official key order: the four depth maps, then the four sky maps
+        return {k: out[k] for k in sorted(out, key=lambda k: (not k.startswith("log_depth"), k))}
