@@ -13,13 +13,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import warnings
-from dataclasses import dataclass, field
-from importlib import resources
-from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -27,218 +22,30 @@ from torch import nn
 from mvsa.combiner import CostVolumeViT
 from mvsa.cost_volume import DotCostVolume, ViewAgnosticCostVolume
 from mvsa.decoder import DPTHead
-from mvsa.depth_range import depth_from_logits, heuristic_depth_range, refine_depth_range
+from mvsa.depth_range import heuristic_depth_range, refine_depth_range
 from mvsa.encoders import MatchingEncoder, MonoEncoder
 from mvsa.prediction import MVSAPrediction
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-RESOLUTION_MULTIPLE = 16
-
-
-class MVSAInputError(ValueError):
-    """Inputs of the wrong shape, type, range or resolution."""
-
-
-class UnsupportedResolutionError(MVSAInputError):
-    """A model resolution the network cannot run at."""
-
-
-# ---------------------------------------------------------------------------------------------
-# Configuration
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class VitConfig:
-    embed_dim: int = 768
-    """Token width of both ViTs (ViT-B)."""
-    depth: int = 12
-    """Number of transformer blocks."""
-    num_heads: int = 12
-    """Attention heads."""
-    mlp_ratio: float = 4.0
-    """Hidden width of the block MLP / embed_dim."""
-    patch_size: int = 14
-    """DINOv2 patch size."""
-    pos_grid: int = 37
-    """Side of the learned position-embedding grid (518 px / 14)."""
-    interpolate_offset: float = 0.1
-    """DINOv2's offset added to the token grid when resizing the position embedding."""
-
-
-@dataclass
-class MVSAConfig:
-    kind: str = "hero"
-    """Model name: "hero" or "dot"."""
-    cost_volume: str = "view_agnostic_mlp"
-    """Cost volume: "view_agnostic_mlp" (hero metadata MLP) or "dot" (mean dot product)."""
-    resolution: tuple[int, int] = (480, 640)
-    """Model input (H, W) in pixels; multiples of 16. Images are resized to it."""
-    num_depth_planes: int = 64
-    """Log-spaced planes in the cost volume."""
-    matching_scale: float = 0.25
-    """Resolution of the matching features / cost volume relative to the input."""
-    matching_feature_dims: int = 16
-    """Channels of the matching features."""
-    mlp_channels: tuple[int, ...] = (46, 32, 32, 2)
-    """Hero MLP widths (input = 2 x features + 14 metadata channels); unused by "dot"."""
-    vit: VitConfig = field(default_factory=VitConfig)
-    """The two DINOv2 ViTs."""
-    mono_layers: tuple[int, ...] = (0, 2, 4, 5, 8, 11)
-    """Mono ViT blocks returned; the first two feed the patchifier, the rest the fusers."""
-    fused_blocks: tuple[int, ...] = (2, 5, 8, 11)
-    """CV-ViT blocks that get mono features added before them."""
-    cv_output_blocks: tuple[int, ...] = (2, 5, 8, 11)
-    """CV-ViT blocks whose tokens feed the DPT head."""
-    patch_embed_channels: tuple[int, ...] = (128, 256)
-    """Patchifier widths at 1/4 and 1/8."""
-    patch_embed_projections: tuple[int, ...] = (96, 192)
-    """Widths of the mono features injected at 1/4 and 1/8."""
-    dpt_features: int = 128
-    """DPT fusion width."""
-    dpt_out_channels: tuple[int, ...] = (96, 192, 384, 768)
-    """DPT reassemble widths."""
-    dpt_head_features: int = 32
-    """Hidden width of each output head."""
-    prediction_scale: float = 1.0
-    """Output s0 resolution relative to the input."""
-    max_cost_volume_chunk: int = 1 << 16
-    """Samples (batch x sources x planes x pixels) the cost volume processes at once."""
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> MVSAConfig:
-        data = dict(data)
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown MVSA config keys {sorted(unknown)}; known: {sorted(known)}")
-        if "vit" in data:
-            data["vit"] = VitConfig(**data["vit"])
-        for key in ("resolution", "mlp_channels", "mono_layers", "fused_blocks", "cv_output_blocks",
-                    "patch_embed_channels", "patch_embed_projections", "dpt_out_channels"):
-            if key in data:
-                data[key] = tuple(data[key])
-        return cls(**data)
-
-
-def config_path(kind: str) -> Path:
-    """The packaged ``configs/mvsa_<kind>.yaml``."""
-    name = f"mvsa_{kind}.yaml"
-    try:
-        candidate = resources.files("mvsa_configs") / name
-        if candidate.is_file():
-            return Path(str(candidate))
-    except (ModuleNotFoundError, TypeError):
-        pass
-    return Path(__file__).resolve().parents[1] / "configs" / name
-
-
-def load_config(kind: str = "hero") -> MVSAConfig:
-    import yaml
-
-    path = config_path(kind)
-    if not path.is_file():
-        raise FileNotFoundError(f"no MVSA config for kind {kind!r} at {path}; kinds are 'hero' and 'dot'")
-    with open(path) as f:
-        return MVSAConfig.from_dict(yaml.safe_load(f))
-
-
-def check_resolution(resolution: Sequence[int]) -> tuple[int, int]:
-    if len(resolution) != 2:
-        raise UnsupportedResolutionError(f"resolution must be (H, W), got {resolution!r}")
-    h, w = (int(v) for v in resolution)
-    if h <= 0 or w <= 0 or h % RESOLUTION_MULTIPLE or w % RESOLUTION_MULTIPLE or min(h, w) < 64:
-        raise UnsupportedResolutionError(
-            f"MVSA resolution {h}x{w} (HxW) is not supported: both sides must be multiples of "
-            f"{RESOLUTION_MULTIPLE} and at least 64 (e.g. 480x640, 384x512)"
-        )
-    return h, w
-
-
-# ---------------------------------------------------------------------------------------------
-# Inputs of one forward pass
-# ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class MVSAInputs:
-    """Everything a forward pass needs, at the model resolution (what the official dataset feeds).
-
-    Images are ImageNet-normalised; K_matching is the K of the matching grid (fx, cx, fy, cy
-    scaled by matching_scale, no half-pixel shift). Images may be None when features are given.
-    """
-
-    ref_image: torch.Tensor | None  # [B, 3, H, W]
-    src_images: torch.Tensor | None  # [B, M, 3, H, W]
-    ref_invK_matching: torch.Tensor  # [B, 4, 4]
-    src_K_matching: torch.Tensor  # [B, M, 4, 4]
-    ref_world_T_cam: torch.Tensor  # [B, 4, 4]
-    ref_cam_T_world: torch.Tensor  # [B, 4, 4]
-    src_world_T_cam: torch.Tensor  # [B, M, 4, 4]
-    src_cam_T_world: torch.Tensor  # [B, M, 4, 4]
-
-    @property
-    def batch_size(self) -> int:
-        return self.ref_world_T_cam.shape[0]
-
-    @property
-    def num_sources(self) -> int:
-        return self.src_world_T_cam.shape[1]
-
-
-def _to_tensor(x, name: str) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        return x
-    if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(x))
-    raise MVSAInputError(f"{name}: expected a torch.Tensor or numpy array, got {type(x).__name__}")
-
-
-def _as_4x4(K: torch.Tensor) -> torch.Tensor:
-    if K.shape[-2:] == (4, 4):
-        return K.clone()
-    if K.shape[-2:] != (3, 3):
-        raise MVSAInputError(f"intrinsics must be [..., 3, 3] or [..., 4, 4], got {tuple(K.shape)}")
-    out = torch.zeros(*K.shape[:-2], 4, 4, dtype=K.dtype, device=K.device)
-    out[..., :3, :3] = K
-    out[..., 3, 3] = 1
-    return out
-
-
-def _check_finite(t: torch.Tensor, name: str) -> None:
-    if t.is_floating_point() and not torch.isfinite(t).all():
-        raise MVSAInputError(f"{name} contains NaN or infinite values")
-
-
-_WARNED_CPU_BF16 = False
-
-
-def cpu_has_native_bf16() -> bool:
-    """Whether oneDNN has native bf16 kernels here (AVX512-BF16 / AMX); False on AVX2-only CPUs."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
-def _warn_if_slow_cpu_bf16() -> None:
-    global _WARNED_CPU_BF16
-    if not _WARNED_CPU_BF16 and not cpu_has_native_bf16():
-        _WARNED_CPU_BF16 = True
-        warnings.warn(
-            "precision='bf16' on a CPU without native bf16 support (no AVX512-BF16/AMX): matmuls and "
-            "convolutions are emulated and run several times slower than fp32; use fp32 here",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-
-
-def _inverse_pose(world_T_cam: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-    """cam_T_world inverted in float64 (from the caller's precision), then cast, as the official
-    dataset computes it."""
-    return torch.linalg.inv(world_T_cam.double()).to(dtype)
-
+from mvsa.config import (  # noqa: F401  (re-exported)
+    RESOLUTION_MULTIPLE,
+    MVSAConfig,
+    MVSAInputError,
+    UnsupportedResolutionError,
+    VitConfig,
+    check_resolution,
+    config_path,
+    load_config,
+)
+from mvsa.inputs import (  # noqa: F401  (re-exported)
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    MVSAInputs,
+    _as_4x4,
+    _check_finite,
+    _inverse_pose,
+    _to_tensor,
+    _warn_if_slow_cpu_bf16,
+    cpu_has_native_bf16,
+)
 
 # ---------------------------------------------------------------------------------------------
 # The model
@@ -712,6 +519,11 @@ __all__ = [
     "MVSAInputs",
     "MVSAInputError",
     "UnsupportedResolutionError",
+    "VitConfig",
     "build_model",
+    "check_resolution",
+    "config_path",
+    "cpu_has_native_bf16",
     "load_config",
+    "RESOLUTION_MULTIPLE",
 ]
