@@ -251,8 +251,16 @@ class MVSA(nn.Module):
 
     @staticmethod
     def _compute_dtype(t: torch.Tensor) -> torch.dtype:
-        if torch.is_autocast_enabled(t.device.type):
-            return torch.get_autocast_dtype(t.device.type)
+        """The autocast dtype for ``t``'s device when autocast is on there, else ``t.dtype``."""
+        device = t.device.type
+        try:
+            if torch.is_autocast_enabled(device):
+                return torch.get_autocast_dtype(device)
+        except TypeError:  # torch < 2.4: per-device functions
+            if device == "cpu" and torch.is_autocast_cpu_enabled():
+                return torch.get_autocast_cpu_dtype()
+            if device == "cuda" and torch.is_autocast_enabled():
+                return torch.get_autocast_gpu_dtype()
         return t.dtype
 
     # -- preprocessing -----------------------------------------------------------------------
@@ -387,8 +395,12 @@ class MVSA(nn.Module):
         inputs = self.prepare_inputs(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K)
         min_depth = max_depth = None
         if depth_range is not None:
-            min_depth = torch.as_tensor(depth_range[0], dtype=torch.float32).reshape(-1).expand(B)
-            max_depth = torch.as_tensor(depth_range[1], dtype=torch.float32).reshape(-1).expand(B)
+            if len(depth_range) != 2:
+                raise MVSAInputError(f"depth_range must be (min, max), got {depth_range!r}")
+            bounds = [torch.as_tensor(v, dtype=torch.float32).reshape(-1).cpu() for v in depth_range]
+            if any(b.numel() not in (1, B) for b in bounds):
+                raise MVSAInputError(f"depth_range values must be scalars or have one value per reference frame ({B})")
+            min_depth, max_depth = (b.expand(B) for b in bounds)
 
         device_type = self.device.type
         autocast = (

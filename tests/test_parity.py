@@ -8,6 +8,9 @@ Pass 2 runs with the recorded pass-2 range injected (our cascade's own range dif
 ~1e-6 through ``torch.quantile`` rounding; that is checked separately). The public ``predict``
 path (uint8 images recovered exactly from the recorded ones, K at image resolution,
 camera-to-world poses only) is checked against pass 1.
+
+Each model runs once per module (pass 1, injected pass 2, one ``predict``; ~1 min for both
+models on 2 cores) and every test below checks part of those runs.
 """
 
 from __future__ import annotations
