@@ -45,8 +45,10 @@ class FeatureFusionBlock(nn.Module):
         x = self.resConfUnit2(x)
         if size is None:
             size = (x.shape[-2] * 2, x.shape[-1] * 2)
-        x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
-        return self.out_conv(x)
+        # The official order is resize, then 1x1 conv. Bilinear weights sum to one, so the two
+        # commute (bias included): the conv at the coarse size is up to 4x cheaper and never
+        # holds the fine input and output at once. Results agree to float rounding.
+        return upsample_bilinear(self.out_conv(x), size)
 
 
 class Scratch(nn.Module):
@@ -72,14 +74,77 @@ def _head(features: int, head_features: int, scale: float) -> nn.Sequential:
     )
 
 
-def _run_head(head: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-    x = head[0](x)
+HEAD_STRIP_ELEMENTS = 1 << 21
+"""Upsampled elements (channels x rows x width) a head holds at once: its full-resolution
+input would be 79 MB at 480x640, a strip is 8 MB."""
+
+
+def _upsampled_rows(x: torch.Tensor, rows: torch.Tensor, out_height: int, out_width: int) -> torch.Tensor:
+    """Rows ``rows`` of ``F.interpolate(x, (out_height, out_width), "bilinear", align_corners=True)``.
+
+    x: [B, C, h, w] -> [B, C, len(rows), out_width]. Rows are linear blends of two input rows
+    (align_corners: output row r samples input row r * (h - 1) / (out_height - 1)); the width
+    is resized with the same interpolate call (an unchanged height maps rows to themselves).
+    """
+    h = x.shape[-2]
+    scale = (h - 1) / (out_height - 1) if out_height > 1 else 0.0
+    y = rows.to(torch.float32) * scale
+    y0 = y.floor().long().clamp_(0, h - 1)
+    y1 = (y0 + 1).clamp_(max=h - 1)
+    wy = (y - y0).to(x.dtype).view(1, 1, -1, 1)
+    top, bottom = x.index_select(2, y0), x.index_select(2, y1)  # [B, C, n, w]
+    blended = torch.lerp(top, bottom, wy)
+    return F.interpolate(blended, size=(len(rows), out_width), mode="bilinear", align_corners=True)
+
+
+def upsample_bilinear(x: torch.Tensor, size: tuple[int, int], strip_elements: int = HEAD_STRIP_ELEMENTS) -> torch.Tensor:
+    """``F.interpolate(x, size, mode="bilinear", align_corners=True)`` built in row strips.
+
+    x: [B, C, h, w] -> [B, C, *size], in x's memory format. The whole-tensor call holds several
+    full-size temporaries (100 MB for the 1/2-resolution path at 480x640); strips hold ~8 MB.
+    """
+    B, C = x.shape[:2]
+    out_h, out_w = size
+    if out_h <= x.shape[-2] or C * out_h * out_w <= strip_elements:
+        return F.interpolate(x, size=size, mode="bilinear", align_corners=True)
+    channels_last = x.dim() == 4 and x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous()
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    out = torch.empty((B, C, out_h, out_w), dtype=x.dtype, device=x.device, memory_format=fmt)
+    step = max(1, strip_elements // (C * out_w))
+    for r0 in range(0, out_h, step):
+        r1 = min(out_h, r0 + step)
+        out[:, :, r0:r1] = _upsampled_rows(x, torch.arange(r0, r1, device=x.device), out_h, out_w)
+    return out
+
+
+def _run_head(head: nn.Sequential, x: torch.Tensor, strip_elements: int = HEAD_STRIP_ELEMENTS) -> torch.Tensor:
+    """conv3x3 -> bilinear resize -> conv3x3 -> ReLU -> conv1x1, in row strips when upsampling.
+
+    An upsampling head never materialises its full-resolution input: each strip of output rows
+    is built from the upsampled rows it needs (one halo row each side, zeros at the image
+    border, as the conv's own padding) and convolved with ``padding=(0, 1)``.
+    """
+    x = head[0](x)  # [B, C, h, w]
     scale = head[1].scale_factor
     # With align_corners=True the scale only sets the output size: floor(size * scale).
-    size = (int(x.shape[-2] * scale), int(x.shape[-1] * scale))
-    if size != tuple(x.shape[-2:]):
-        x = F.interpolate(x, size=size, mode="bilinear", align_corners=True)
-    return head[4](head[3](head[2](x)))
+    out_h, out_w = int(x.shape[-2] * scale), int(x.shape[-1] * scale)
+    if (out_h, out_w) == tuple(x.shape[-2:]):
+        return head[4](head[3](head[2](x)))
+    if out_h <= x.shape[-2]:  # downsampling heads are small: resize whole
+        x = F.interpolate(x, size=(out_h, out_w), mode="bilinear", align_corners=True)
+        return head[4](head[3](head[2](x)))
+    conv, last = head[2], head[4]
+    B, C = x.shape[:2]
+    step = max(1, strip_elements // (C * out_w))
+    out = x.new_empty(B, last.out_channels, out_h, out_w)
+    for r0 in range(0, out_h, step):
+        r1 = min(out_h, r0 + step)
+        lo, hi = max(0, r0 - 1), min(out_h, r1 + 1)
+        strip = _upsampled_rows(x, torch.arange(lo, hi, device=x.device), out_h, out_w)  # [B, C, hi-lo, out_w]
+        strip = F.pad(strip, (0, 0, lo - (r0 - 1), (r1 + 1) - hi))  # zero rows outside the image
+        y = F.conv2d(strip, conv.weight, conv.bias, padding=(0, 1))  # [B, C', r1-r0, out_w]
+        out[:, :, r0:r1] = last(F.relu_(y))
+    return out
 
 
 class DPTHead(nn.Module):

@@ -154,6 +154,7 @@ class MVSA(nn.Module):
         return_mask: bool = True,
         return_intermediates: bool = False,
         heads: str = "all",
+        features_only: bool = False,
     ) -> dict[str, Any]:
         """One pass of the network (the official ``DepthModel.forward`` without refinement).
 
@@ -165,7 +166,8 @@ class MVSA(nn.Module):
         and the features used (``mono_feats``, ``ref_matching_feats``, ``src_matching_feats``);
         with ``return_intermediates`` also ``cv_feats`` (the 4 CV-ViT (tokens, cls) pairs).
         ``heads="depth_s0"`` runs only the full-resolution depth head (enough for the cascade's
-        intermediate passes); "all" runs the 4 depth and 4 sky heads.
+        intermediate passes); "all" runs the 4 depth and 4 sky heads. ``features_only`` returns
+        just the three feature entries (no cost volume, no depth).
         """
         if heads not in ("all", "depth_s0"):
             raise ValueError(f"heads must be 'all' or 'depth_s0', got {heads!r}")
@@ -180,8 +182,12 @@ class MVSA(nn.Module):
             src_img = self._need(inputs.src_images, "src_images")
             frames = torch.cat([ref_img[:, None], src_img], dim=1).flatten(0, 1)
             feats = self.matching_features(frames).unflatten(0, (B, M + 1))
+            del frames, ref_img, src_img  # 28 MB per 1+7 views at 480x640, not needed again
             ref_matching_feats = feats[:, 0] if ref_matching_feats is None else ref_matching_feats
             src_matching_feats = feats[:, 1:].contiguous() if src_matching_feats is None else src_matching_feats
+            del feats
+        if features_only:
+            return {"mono_feats": mono_feats, "ref_matching_feats": ref_matching_feats, "src_matching_feats": src_matching_feats}
 
         geo_dtype = torch.promote_types(inputs.ref_world_T_cam.dtype, torch.float32)
         device_type = inputs.ref_world_T_cam.device.type
@@ -408,7 +414,17 @@ class MVSA(nn.Module):
         )
         passes: list[dict[str, Any]] = []
         ranges = []
+        del ref_image, src_images  # only ``inputs`` (resized, normalised) is used from here
         with autocast:
+            if mono_feats is None:
+                mono_feats = self.mono_features(self._need(inputs.ref_image, "ref_image"))
+            if ref_matching_feats is None or src_matching_feats is None:
+                feats = self(inputs, min_depth, max_depth, mono_feats=mono_feats, features_only=True)
+                ref_matching_feats = feats["ref_matching_feats"] if ref_matching_feats is None else ref_matching_feats
+                src_matching_feats = feats["src_matching_feats"] if src_matching_feats is None else src_matching_feats
+                del feats
+            # the encoders have run: the images are not needed again (60 MB for 1+7 at 480x640)
+            inputs = dataclasses.replace(inputs, ref_image=None, src_images=None)
             for p in range(num_refinements + 1):
                 last = p == num_refinements
                 out = self(
@@ -426,8 +442,6 @@ class MVSA(nn.Module):
                     out["src_matching_feats"] = src_matching_feats
                 passes.append(out)
                 ranges.append((out["min_depth"].reshape(B), out["max_depth"].reshape(B)))
-                # the encoders have run: later passes need only their features
-                inputs = dataclasses.replace(inputs, ref_image=None, src_images=None)
                 if p < num_refinements:
                     with torch.autocast(device_type, enabled=False):
                         min_depth, max_depth = refine_depth_range(out["depth_pred_s0_b1hw"], out["min_depth"], out["max_depth"])
