@@ -13,6 +13,9 @@ Each configuration runs in its own process, so peak RSS is per configuration: ``
 peak after loading the model (weights are memory-mapped: they become resident during the first
 frame), ``peak`` the peak including inference; ``cpu`` is the process CPU time per frame (all
 threads), which is less sensitive than wall time to other processes on a shared machine.
+Each configuration also prints the wall time of every stage for one more frame and the
+architecture's floor on this machine: the three ViT-B passes (mono encoder + the cost-volume
+ViT of each pass) are a fixed number of GEMM FLOPs, divided by the GEMM rate measured here.
 The official code on this 2-core machine class: hero 16.1-16.5 s, dot 8.5-8.8 s, 2.47 GB.
 """
 
@@ -102,6 +105,63 @@ def build(kind: str, device: str, checkpoint: str | None):
     return model.to(device).eval(), "random init"
 
 
+STAGES = {  # module -> label; the cost-volume ViT is cost_volume_net minus its patchifier
+    "encoder": "mono ViT", "matching_model": "matching", "cost_volume": "cost volume",
+    "cost_volume_net.patch_embed": "CV patchifier", "cost_volume_net": "CV ViT", "depth_decoder": "DPT head",
+}
+
+
+def stage_seconds(model, run) -> dict[str, float]:
+    """Wall seconds per stage of one ``run()`` (forward hooks around each stage module)."""
+    import torch
+
+    totals = dict.fromkeys(STAGES.values(), 0.0)
+    starts: dict[str, float] = {}
+    handles = []
+
+    def sync():
+        if model.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    for name, label in STAGES.items():
+        module = model.get_submodule(name)
+        handles.append(module.register_forward_pre_hook(lambda m, i, n=name: (sync(), starts.__setitem__(n, time.perf_counter()), None)[-1]))
+        handles.append(module.register_forward_hook(
+            lambda m, i, o, n=name, l=label: (sync(), totals.__setitem__(l, totals[l] + time.perf_counter() - starts[n]), None)[-1]))
+    try:
+        run()
+    finally:
+        for h in handles:
+            h.remove()
+    totals["CV ViT"] -= totals["CV patchifier"]
+    return totals
+
+
+def vit_gflop(tokens: int, dim: int = 768, blocks: int = 12, mlp_ratio: int = 4) -> float:
+    """Multiply-adds x 2 of a ViT's blocks: qkv, projection and MLP GEMMs plus attention."""
+    gemm = 2 * tokens * (4 * dim * dim + 2 * mlp_ratio * dim * dim)
+    attention = 4 * tokens * tokens * dim
+    return blocks * (gemm + attention) / 1e9
+
+
+def gemm_gflops(device: str, tokens: int = 1201) -> float:
+    """This machine's fp32 GEMM rate at the ViT's MLP shape ([tokens, 768] x [768, 3072])."""
+    import torch
+
+    a = torch.randn(tokens, 768, device=device)
+    b = torch.randn(768, 3072, device=device)
+    for _ in range(3):
+        a @ b
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    n, t = 10, time.perf_counter()
+    for _ in range(n):
+        a @ b
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+    return 2 * tokens * 768 * 3072 * n / (time.perf_counter() - t) / 1e9
+
+
 def worker(kind: str, precision: str, device: str, repeats: int, threads: int, num_sources: int,
            checkpoint: str | None) -> dict:
     import torch
@@ -127,12 +187,16 @@ def worker(kind: str, precision: str, device: str, repeats: int, threads: int, n
         times.append(time.perf_counter() - t)
         cpu_times.append(time.process_time() - c)
     depth = pred.depth.float().cpu()
+    stages = stage_seconds(model, lambda: model.predict(*args, num_refinements=1, precision=precision))
+    h, w = model.resolution
+    tokens = (h * 14 // 16 // 14) * (w * 14 // 16 // 14) + 1  # both ViTs: 1/16 grid + cls
     result = {
         "kind": kind, "precision": precision, "device": device, "threads": threads, "sources": num_sources,
         "seconds": times, "cpu_seconds": cpu_times, "load_s": load_s, "load_rss_gb": load_rss, "peak_rss_gb": peak_rss_gb(),
         "import_rss_gb": start_rss,
         "weights": weights, "inputs": source, "depth_median": float(depth.median()),
-        "load_avg": os.getloadavg()[0],
+        "load_avg": os.getloadavg()[0], "stages": stages,
+        "vit_tokens": tokens, "vit_gflop": vit_gflop(tokens), "gemm_gflops": gemm_gflops(device),
     }
     if precision != "fp32":  # accuracy against fp32 on the same inputs
         ref = model.predict(*args, num_refinements=1, precision="fp32").depth.float().cpu()
@@ -193,6 +257,12 @@ def main(argv: list[str] | None = None) -> None:
                 runs = ", ".join(f"{s:.2f}" for s in r["seconds"])
                 print(f"{kind:6s} {precision:5s} {device:6s} {min(r['seconds']):13.2f} {runs:>18s} "
                       f"{r['load_rss_gb']:8.2f}G {r['peak_rss_gb']:8.2f}G  {'; '.join(notes)}", flush=True)
+                stage_text = ", ".join(f"{label} {sec:.2f}" for label, sec in r["stages"].items())
+                vit_floor = 3 * r["vit_gflop"] / r["gemm_gflops"]
+                print(f"{'':20s} stages (s, one more frame): {stage_text}")
+                print(f"{'':20s} floor: 3 ViT-B passes x {r['vit_gflop']:.0f} GFLOP ({r['vit_tokens']} tokens) at this "
+                      f"machine's {r['gemm_gflops']:.0f} GFLOP/s GEMM rate = {vit_floor:.1f} s; measured ViTs "
+                      f"{r['stages']['mono ViT'] + r['stages']['CV ViT']:.2f} s", flush=True)
     tmp.cleanup()
 
 

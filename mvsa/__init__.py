@@ -4,12 +4,29 @@
     model = mvsa.load_model("mvsanywhere_hero.ckpt")          # official checkpoint
     pred = model.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam)
     pred.depth                                                 # [B, H, W] in pose units
+
+The names below are imported on first use, so that torch-free helpers such as
+``mvsa.atomic_io`` do not pull in torch and the network code.
 """
 
 from __future__ import annotations
 
-from mvsa.model import MVSA, MVSAConfig, MVSAInputError, MVSAInputs, UnsupportedResolutionError, build_model
-from mvsa.prediction import MVSAPrediction
+import importlib
+from typing import TYPE_CHECKING, Any
+
+_LAZY = {
+    "MVSA": "mvsa.model",
+    "MVSAConfig": "mvsa.model",
+    "MVSAInputError": "mvsa.model",
+    "MVSAInputs": "mvsa.model",
+    "UnsupportedResolutionError": "mvsa.model",
+    "build_model": "mvsa.model",
+    "MVSAPrediction": "mvsa.prediction",
+}
+
+if TYPE_CHECKING:
+    from mvsa.model import MVSA, MVSAConfig, MVSAInputError, MVSAInputs, UnsupportedResolutionError, build_model
+    from mvsa.prediction import MVSAPrediction
 
 
 def load_model(*args, **kwargs) -> MVSA:
@@ -17,6 +34,19 @@ def load_model(*args, **kwargs) -> MVSA:
     from mvsa.checkpoint import load_model as _load_model
 
     return _load_model(*args, **kwargs)
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'mvsa' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
 
 
 __all__ = [

@@ -225,6 +225,27 @@ def intrinsics_half_to_opencv(K: ArrayLike) -> torch.Tensor:
     return K
 
 
+def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """OpenCV ``world_T_cam`` [4, 4] (float64) at ``eye`` looking at ``target``.
+
+    The camera's z points at the target, its y (image down) is as close to ``-up`` as the view
+    allows, x = y cross z. When the view is (nearly) parallel to ``up``, another axis stands in
+    for it, so a camera looking straight down still gets a valid pose.
+    """
+    eye = np.asarray(eye, dtype=np.float64)
+    forward = np.asarray(target, dtype=np.float64) - eye
+    forward /= np.linalg.norm(forward)
+    up = np.asarray(up, dtype=np.float64)
+    if abs(np.dot(forward, up)) > 0.999 * np.linalg.norm(up):
+        up = np.array([0.0, 1.0, 0.0]) if abs(forward[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
+    return pose
+
+
 # ----------------------------------------------------------------------------- OpenCV <-> OpenGL
 
 

@@ -22,6 +22,8 @@ from typing import Callable
 import numpy as np
 import open3d as o3d
 
+from mvsa.geometry import look_at  # noqa: F401  (re-exported: views are built with it)
+
 
 @dataclass(frozen=True)
 class PinholeView:
@@ -48,21 +50,6 @@ def pixel_rays(view: PinholeView) -> tuple[np.ndarray, np.ndarray]:
     dirs = cam_dirs @ rotation.T
     origins = np.broadcast_to(view.world_T_cam[:3, 3], dirs.shape)
     return np.ascontiguousarray(origins), np.ascontiguousarray(dirs)
-
-
-def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-    """OpenCV camera-to-world pose [4, 4] at ``eye`` looking at ``target`` with ``up`` upwards in the image."""
-    forward = np.asarray(target, float) - np.asarray(eye, float)
-    forward /= np.linalg.norm(forward)
-    up = np.asarray(up, float)
-    if abs(np.dot(forward, up)) > 0.999:  # looking along up: pick any other up
-        up = np.array([0.0, 1.0, 0.0]) if abs(forward[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
-    return pose
 
 
 def orbit_views(

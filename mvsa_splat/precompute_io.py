@@ -15,47 +15,20 @@ run leaves either the complete file or none.
 
 from __future__ import annotations
 
-import io
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mvsa.atomic_io import TMP_MARK, atomic_save_npy, atomic_write_bytes, atomic_write_json  # noqa: F401  (re-exported)
+
 INDEX_NAME = "mvsa_index.json"
 SHARD_DIR = ".shards"
 MAP_DIRS = {"depth": ".npy", "normal": ".npy", "confidence": ".npy", "preview": ".jpg"}
-TMP_MARK = ".tmp-"
 STATUS_ORDER = {"pending": 0, "depth": 1, "done": 2}
 """Per-frame status: ``depth`` = phase 1 (depth + normal) written, ``done`` = confidence + preview too."""
-
-
-def _tmp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}{TMP_MARK}{os.getpid()}")
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_path(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_save_npy(path: Path, array: np.ndarray) -> None:
-    buffer = io.BytesIO()
-    np.save(buffer, np.ascontiguousarray(array), allow_pickle=False)
-    atomic_write_bytes(path, buffer.getvalue())
-
-
-def atomic_write_json(path: Path, obj: Any, compact: bool = False) -> None:
-    text = json.dumps(obj, separators=(",", ":")) if compact else json.dumps(obj, indent=1)
-    atomic_write_bytes(path, (text + "\n").encode())
 
 
 def remove_stale_temporaries(output: Path) -> int:

@@ -423,3 +423,28 @@ def test_selection_with_few_frames_and_bad_input():
     bad = poses.copy()
     bad[2] = np.nan
     assert 2 not in select_sources(bad, 0, 7)
+
+
+@pytest.mark.parametrize(
+    "eye, target, up",
+    [
+        ((1.0, -2.0, 0.5), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+        ((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)),  # straight down along -up
+        ((2.0, 1.0, -1.0), (0.5, 0.5, 0.5), (0.0, 1.0, 0.0)),
+    ],
+)
+def test_look_at_is_an_opencv_camera_facing_its_target(eye, target, up):
+    from mvsa.geometry import look_at
+
+    pose = look_at(np.array(eye), np.array(target), np.array(up))
+    R, t = pose[:3, :3], pose[:3, 3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(t, eye)
+    view = np.asarray(target) - np.asarray(eye)
+    np.testing.assert_allclose(R[:, 2], view / np.linalg.norm(view), atol=1e-12)  # +z towards the target
+    # the target projects to the image centre: camera-frame target = (0, 0, distance)
+    cam_target = R.T @ (np.asarray(target) - t)
+    np.testing.assert_allclose(cam_target[:2], 0.0, atol=1e-12)
+    if abs(np.dot(R[:, 2], up)) < 0.999:
+        assert np.dot(R[:, 1], up) < 0  # image y (down) points against world up

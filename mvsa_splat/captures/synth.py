@@ -29,11 +29,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mvsa.geometry import look_at
+
 from .capture import Capture, CaptureError, Frame, intrinsics_matrix
 from .colmap_reader import write_colmap_capture
 from .ground_truth import atomic_save_npy, atomic_write_text, read_ground_truth, write_ground_truth_json
 from .nerfstudio_reader import write_nerfstudio_capture
-from .scenes import UP, Scene, SceneMesh, build_scene
+from .scenes import Scene, SceneMesh, build_scene
 from .textures import mip_pyramid, texture
 
 LIGHTS = ((np.array([0.4, 0.3, 0.85]), 0.55), (np.array([-0.5, -0.6, 0.4]), 0.25))  # (direction to light, weight)
@@ -41,18 +43,6 @@ AMBIENT = 0.35
 SKY_HORIZON = np.array([0.85, 0.90, 0.95], dtype=np.float32)
 SKY_ZENITH = np.array([0.35, 0.55, 0.90], dtype=np.float32)
 MISS_COLOUR = np.array([0.5, 0.5, 0.5], dtype=np.float32)
-
-
-def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray = UP) -> np.ndarray:
-    """OpenCV camera-to-world [4, 4] at `position` looking at `target` (image y points down, world `up` up)."""
-    forward = np.asarray(target, dtype=np.float64) - np.asarray(position, dtype=np.float64)
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, position
-    return pose
 
 
 def pinhole_K(width: int, height: int, hfov_deg: float) -> np.ndarray:
