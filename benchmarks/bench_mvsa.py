@@ -15,7 +15,8 @@ frame), ``peak`` the peak including inference; ``cpu`` is the process CPU time p
 threads), which is less sensitive than wall time to other processes on a shared machine.
 Each configuration also prints the wall time of every stage for one more frame and the
 architecture's floor on this machine: the three ViT-B passes (mono encoder + the cost-volume
-ViT of each pass) are a fixed number of GEMM FLOPs, divided by the GEMM rate measured here.
+ViT of each pass) are a fixed number of GEMM FLOPs, divided by the GEMM rate measured here,
+and (CPU fp32) the whole frame's counted GEMM + convolution + attention FLOPs at that rate.
 The official code on this 2-core machine class: hero 16.1-16.5 s, dot 8.5-8.8 s, 2.47 GB.
 """
 
@@ -137,11 +138,24 @@ def stage_seconds(model, run) -> dict[str, float]:
     return totals
 
 
-def vit_gflop(tokens: int, dim: int = 768, blocks: int = 12, mlp_ratio: int = 4) -> float:
+def vit_gflop(tokens: int, dim: int = 768, blocks: int = 12, mlp_ratio: int = 4, attention_only: bool = False) -> float:
     """Multiply-adds x 2 of a ViT's blocks: qkv, projection and MLP GEMMs plus attention."""
     gemm = 2 * tokens * (4 * dim * dim + 2 * mlp_ratio * dim * dim)
     attention = 4 * tokens * tokens * dim
-    return blocks * (gemm + attention) / 1e9
+    return blocks * (attention if attention_only else gemm + attention) / 1e9
+
+
+def counted_gflop(run, attention_gflop: float) -> float:
+    """GEMM + convolution GFLOP of one ``run()`` (torch's FlopCounterMode, main thread only) plus
+    the attention's, which the counter does not see for the CPU flash kernel. The cost-volume
+    sweep runs on worker threads and is left out: the result is a lower bound."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        run()
+    counted = counter.get_flop_counts().get("Global", {})
+    has_attention = any("scaled_dot_product" in str(op) for op in counted)
+    return counter.get_total_flops() / 1e9 + (0.0 if has_attention else attention_gflop)
 
 
 def gemm_gflops(device: str, tokens: int = 1201) -> float:
@@ -187,16 +201,22 @@ def worker(kind: str, precision: str, device: str, repeats: int, threads: int, n
         times.append(time.perf_counter() - t)
         cpu_times.append(time.process_time() - c)
     depth = pred.depth.float().cpu()
+    peak_gb = peak_rss_gb()  # before the instrumented frames below (the FLOP counter holds memory)
     stages = stage_seconds(model, lambda: model.predict(*args, num_refinements=1, precision=precision))
     h, w = model.resolution
     tokens = (h * 14 // 16 // 14) * (w * 14 // 16 // 14) + 1  # both ViTs: 1/16 grid + cls
+    frame_gflop = None
+    if device == "cpu" and precision == "fp32":
+        frame_gflop = counted_gflop(lambda: model.predict(*args, num_refinements=1, precision=precision),
+                                    3 * vit_gflop(tokens, attention_only=True))
     result = {
         "kind": kind, "precision": precision, "device": device, "threads": threads, "sources": num_sources,
-        "seconds": times, "cpu_seconds": cpu_times, "load_s": load_s, "load_rss_gb": load_rss, "peak_rss_gb": peak_rss_gb(),
+        "seconds": times, "cpu_seconds": cpu_times, "load_s": load_s, "load_rss_gb": load_rss, "peak_rss_gb": peak_gb,
         "import_rss_gb": start_rss,
         "weights": weights, "inputs": source, "depth_median": float(depth.median()),
         "load_avg": os.getloadavg()[0], "stages": stages,
         "vit_tokens": tokens, "vit_gflop": vit_gflop(tokens), "gemm_gflops": gemm_gflops(device),
+        "frame_gflop": frame_gflop,
     }
     if precision != "fp32":  # accuracy against fp32 on the same inputs
         ref = model.predict(*args, num_refinements=1, precision="fp32").depth.float().cpu()
@@ -263,6 +283,12 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"{'':20s} floor: 3 ViT-B passes x {r['vit_gflop']:.0f} GFLOP ({r['vit_tokens']} tokens) at this "
                       f"machine's {r['gemm_gflops']:.0f} GFLOP/s GEMM rate = {vit_floor:.1f} s; measured ViTs "
                       f"{r['stages']['mono ViT'] + r['stages']['CV ViT']:.2f} s", flush=True)
+                if r["frame_gflop"]:
+                    floor = r["frame_gflop"] / r["gemm_gflops"]
+                    print(f"{'':20s} floor: the whole frame's GEMMs, convolutions and attention, {r['frame_gflop']:.0f} GFLOP "
+                          f"(without the cost-volume sweep) = {floor:.1f} s at that rate; this frame ran at "
+                          f"{r['frame_gflop'] / min(r['seconds']):.0f} GFLOP/s ({floor / min(r['seconds']):.0%} of the floor's pace)",
+                          flush=True)
     tmp.cleanup()
 
 
