@@ -11,7 +11,8 @@ view's matching features onto each plane (bilinear ``grid_sample``, zero padding
 
 The official code loops over planes and sources with many small ops. Here planes are processed
 in chunks: all sources and several planes are warped with one ``grid_sample`` (planes stacked
-along the output height) and the MLP is three GEMMs on a channel-major ``[46, samples]`` buffer.
+along the output height); the hero MLP's first layer is split into a per-pixel, a
+per-(source, plane) and a per-sample part, and its layers are GEMMs over the chunk's samples.
 The arithmetic is the same, so results agree to float rounding.
 
 Submodule and buffer names follow the official state dict: ``linear_ramp_1d11``,
@@ -123,6 +124,37 @@ class Project3D(nn.Module):
         return torch.stack([u, v, depth], dim=1)
 
 
+def _fused_linear_available() -> bool:
+    try:
+        x = torch.ones(2, 3)
+        torch.ops.mkldnn._linear_pointwise(x, torch.ones(4, 3), torch.zeros(4), "leaky_relu", [0.01], "")
+        return True
+    except (AttributeError, RuntimeError, NotImplementedError):
+        return False
+
+
+_FUSED_LINEAR: bool | None = None
+
+
+def linear_leaky_rows(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``leaky_relu(x @ weight.T + bias, 0.01)`` for row-major ``x`` [S, C_in] -> [S, C_out].
+
+    On CPU (fp32, no autograd) this is oneDNN's fused linear + activation, about twice as fast
+    as MKL's GEMM followed by a separate activation pass for these narrow layers (32 wide, 65k
+    rows); elsewhere the two plain ops. Results agree to float rounding.
+    """
+    global _FUSED_LINEAR
+    if (
+        x.device.type == "cpu" and x.dtype == torch.float32 and not torch.is_grad_enabled()
+        and not torch.is_autocast_enabled("cpu")
+    ):
+        if _FUSED_LINEAR is None:
+            _FUSED_LINEAR = _fused_linear_available()
+        if _FUSED_LINEAR:
+            return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "leaky_relu", [0.01], "")
+    return F.leaky_relu_(F.linear(x, weight, bias), 0.01)
+
+
 class MLP(nn.Module):
     """Linear / LeakyReLU(0.01) stack without a final activation (``net.0, net.2, net.4``)."""
 
@@ -138,26 +170,13 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)
 
-    def forward_channels_first(
-        self, x_cs: torch.Tensor, scratch: list[torch.Tensor] | None = None, start_layer: int = 0
-    ) -> torch.Tensor:
-        """The MLP on a channel-major [C_in, S] matrix, one GEMM per layer: [C_out, S].
-
-        ``start_layer`` skips layers already applied (``x_cs`` is then that layer's activation);
-        ``scratch`` optionally gives the output buffers of the remaining layers.
-        """
+    def forward_rows(self, x_sc: torch.Tensor, start_layer: int = 0) -> torch.Tensor:
+        """The MLP on a row-major [S, C_in] matrix: [S, C_out]; ``start_layer`` as above."""
         linears = [m for m in self.net if isinstance(m, nn.Linear)]
-        h = x_cs
-        for j, lin in enumerate(linears[start_layer:]):
-            i = start_layer + j
-            w = lin.weight.to(h.dtype)
-            b = lin.bias.to(h.dtype)[:, None]
-            if scratch is not None and j < len(scratch) and scratch[j].shape == (lin.out_features, h.shape[1]):
-                h = torch.addmm(b, w, h, out=scratch[j])
-            else:
-                h = torch.addmm(b, w, h)
-            if i < len(linears) - 1:
-                F.leaky_relu_(h, 0.01)
+        h = x_sc
+        for i in range(start_layer, len(linears)):
+            w, b = linears[i].weight.to(h.dtype), linears[i].bias.to(h.dtype)
+            h = linear_leaky_rows(h, w, b) if i < len(linears) - 1 else F.linear(h, w, b)
         return h
 
 
@@ -405,13 +424,13 @@ class ViewAgnosticCostVolume(CostVolume):
         )
         return {
             "cur": cur,
+            "per_pixel_rows": per_pixel.permute(1, 2, 0).contiguous(),  # [B, N, 32]
+            "per_src_plane_rows": per_src_plane.permute(1, 2, 3, 0).contiguous(),  # [B, K, D, 32]
             "src_centres": src_poses[:, :, :3, 3].to(dtype).permute(2, 0, 1)[..., None, None],  # [3, B, K, 1, 1]
             "min": min_b.view(B, 1, 1, 1),
             "max": max_b.view(B, 1, 1, 1),
             "w_varying": w1[:, self._varying_channels()].contiguous(),  # [32, 23]
             "w_cur_ray": w1[:, 2 * f + 5 : 2 * f + 8].contiguous(),  # [32, 3]
-            "per_pixel": per_pixel,
-            "per_src_plane": per_src_plane,
             "buffers": {},
         }
 
@@ -444,17 +463,16 @@ class ViewAgnosticCostVolume(CostVolume):
         src_rays = x[f + 4 : f + 7]
         _normalise3(points - state["src_centres"], out=src_rays)  # [3, B, K, dc, n]
         torch.sum(cur_rays * src_rays, dim=0, out=x[f + 3])  # cosine of two unit rays
-        # the reference ray's share of the first layer
-        cur_ray_term = torch.einsum("oc,cbdn->obdn", state["w_cur_ray"], cur_rays[:, :, 0])  # [32, B, dc, n]
-
+        # The first layer's per-sample terms, then the MLP on row-major [S, 32] activations (the
+        # layout of the fused linear + activation kernel). x stays channel-major (cheap to build)
+        # and enters the GEMM as a transposed view.
         widths = self.mlp.widths
-        h1 = self._scratch(state, "h1", (widths[1], B, K, dc, n), warped)
-        torch.add(state["per_pixel"][:, :, None, None, n0:n1], state["per_src_plane"][:, :, :, d0:d1, None], out=h1)
-        h1 += cur_ray_term[:, :, None]
-        h1 = h1.view(widths[1], S)
-        torch.addmm(h1, state["w_varying"], x.view(f + 7, S), out=h1)
+        h1 = self._scratch(state, "h1", (B, K, dc, n, widths[1]), warped)
+        torch.add(state["per_pixel_rows"][:, None, None, n0:n1], state["per_src_plane_rows"][:, :, d0:d1, None], out=h1)
+        h1 += torch.einsum("cbdn,oc->bdno", cur_rays[:, :, 0], state["w_cur_ray"])[:, None]  # reference ray's share
+        h1 = h1.view(S, widths[1])
+        torch.addmm(h1, x.view(f + 7, S).t(), state["w_varying"].t(), out=h1)
         F.leaky_relu_(h1, 0.01)
-        rest = [self._scratch(state, f"h{i}", (c, S), warped) for i, c in enumerate(widths[2:], start=2)]
-        out = self.mlp.forward_channels_first(h1, rest, start_layer=1).view(2, B, K, dc, n)
-        weights = torch.softmax(out[1], dim=1)
-        return (weights * out[0]).sum(dim=1)  # [B, dc, n]
+        out = self.mlp.forward_rows(h1, start_layer=1).view(B, K, dc, n, 2)
+        weights = torch.softmax(out[..., 1], dim=1)
+        return (weights * out[..., 0]).sum(dim=1)  # [B, dc, n]

@@ -56,3 +56,21 @@ def test_fusion_block_conv_before_resize_matches_official_order():
         expected = block.out_conv(F.interpolate(h, size=(12, 14), mode="bilinear", align_corners=True))
         got = block(x, skip, size=(12, 14))
     torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("grad", [False, True])
+def test_cost_volume_mlp_rows_match_the_module(grad):
+    """The hero MLP on row-major activations (fused oneDNN linear + LeakyReLU on CPU when no
+    autograd is recorded, plain ops otherwise) equals the nn.Sequential it replaces."""
+    from mvsa.cost_volume import MLP
+
+    torch.manual_seed(3)
+    mlp = MLP([46, 32, 32, 2])
+    x = torch.randn(1000, 46)
+    with torch.set_grad_enabled(grad):
+        got = mlp.forward_rows(x)
+        expected = mlp(x)
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    if grad:
+        got.sum().backward()
+        assert mlp.net[0].weight.grad is not None
