@@ -1,4 +1,4 @@
-"""The DPT head's memory-saving paths agree with the plain whole-tensor ops."""
+"""Memory- and speed-saving paths of the network (DPT heads in strips, fused cost-volume MLP) agree with the plain ops."""
 
 from __future__ import annotations
 
