@@ -177,7 +177,7 @@ def gemm_gflops(device: str, tokens: int = 1201) -> float:
 
 
 def worker(kind: str, precision: str, device: str, repeats: int, threads: int, num_sources: int,
-           checkpoint: str | None) -> dict:
+           checkpoint: str | None, with_stages: bool = True) -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -202,11 +202,11 @@ def worker(kind: str, precision: str, device: str, repeats: int, threads: int, n
         cpu_times.append(time.process_time() - c)
     depth = pred.depth.float().cpu()
     peak_gb = peak_rss_gb()  # before the instrumented frames below (the FLOP counter holds memory)
-    stages = stage_seconds(model, lambda: model.predict(*args, num_refinements=1, precision=precision))
+    stages = stage_seconds(model, lambda: model.predict(*args, num_refinements=1, precision=precision)) if with_stages else {}
     h, w = model.resolution
     tokens = (h * 14 // 16 // 14) * (w * 14 // 16 // 14) + 1  # both ViTs: 1/16 grid + cls
     frame_gflop = None
-    if device == "cpu" and precision == "fp32":
+    if with_stages and device == "cpu" and precision == "fp32":
         frame_gflop = counted_gflop(lambda: model.predict(*args, num_refinements=1, precision=precision),
                                     3 * vit_gflop(tokens, attention_only=True))
     result = {
@@ -234,13 +234,15 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=2, help="frames timed per configuration")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--sources", type=int, default=7)
+    parser.add_argument("--no-stages", action="store_true", help="skip the per-stage frame and the FLOP count")
     parser.add_argument("--worker", nargs=3, metavar=("KIND", "PRECISION", "DEVICE"), help=argparse.SUPPRESS)
     parser.add_argument("--checkpoint", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
 
     if args.worker:
         kind, precision, device = args.worker
-        result = worker(kind, precision, device, args.repeats, args.threads, args.sources, args.checkpoint)
+        result = worker(kind, precision, device, args.repeats, args.threads, args.sources, args.checkpoint,
+                        with_stages=not args.no_stages)
         print(json.dumps(result))
         return
 
@@ -261,6 +263,8 @@ def main(argv: list[str] | None = None) -> None:
             for precision in args.precisions:
                 cmd = [sys.executable, __file__, "--worker", kind, precision, device, "--repeats", str(args.repeats),
                        "--threads", str(args.threads), "--sources", str(args.sources)]
+                if args.no_stages:
+                    cmd.append("--no-stages")
                 if checkpoints[kind] is not None:
                     cmd += ["--checkpoint", str(checkpoints[kind])]
                 proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -277,6 +281,8 @@ def main(argv: list[str] | None = None) -> None:
                 runs = ", ".join(f"{s:.2f}" for s in r["seconds"])
                 print(f"{kind:6s} {precision:5s} {device:6s} {min(r['seconds']):13.2f} {runs:>18s} "
                       f"{r['load_rss_gb']:8.2f}G {r['peak_rss_gb']:8.2f}G  {'; '.join(notes)}", flush=True)
+                if not r["stages"]:
+                    continue
                 stage_text = ", ".join(f"{label} {sec:.2f}" for label, sec in r["stages"].items())
                 vit_floor = 3 * r["vit_gflop"] / r["gemm_gflops"]
                 print(f"{'':20s} stages (s, one more frame): {stage_text}")
