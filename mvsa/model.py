@@ -222,7 +222,16 @@ class MVSA(nn.Module):
             )
 
         cv_feats = self.cost_volume_net(cost_volume.to(self._compute_dtype(cost_volume)), mono_feats)
-        raw = self.depth_decoder(cv_feats, H // 16, W // 16, None if heads == "all" else {"log_depth_pred_s0_b1hw"})
+        # The DPT head runs in fp32 even under bf16 autocast: its logits set the depth through
+        # exp(log dmin + log(dmax / dmin) * sigmoid(x)), and bf16 there alone made the median depth
+        # differ from fp32 by ~1 % (0.27 % with an fp32 head; parity weights, 128x160).
+        with torch.autocast(device_type, enabled=False):
+            head_dtype = self.depth_decoder.projects[0].weight.dtype  # fp32 (fp64 for a .double() model)
+            cv_feats_fp32 = [(tokens.to(head_dtype), cls.to(head_dtype)) for tokens, cls in cv_feats]
+            raw = self.depth_decoder(
+                cv_feats_fp32, H // 16, W // 16, None if heads == "all" else {"log_depth_pred_s0_b1hw"}
+            )
+            del cv_feats_fp32
 
         out: dict[str, Any] = {}
         with torch.autocast(device_type, enabled=False):
