@@ -332,8 +332,17 @@ def test_scaled_poses_scale_depths(room, room_run, tmp_path):
         assert (conf == conf37).mean() > 0.95
 
 
+def _default_sigint() -> None:
+    # A job started in the background by a non-interactive shell (`bash .ci/run &`) inherits
+    # SIGINT ignored, and Python then never turns Ctrl-C into KeyboardInterrupt: give the child
+    # the default disposition so that the interrupt test sees what a user at a terminal sees.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _run_cli(args: list[str], **kwargs) -> subprocess.Popen:
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    if os.name == "posix":
+        kwargs.setdefault("preexec_fn", _default_sigint)
     return subprocess.Popen([sys.executable, *args], cwd=REPO, env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, **kwargs)
 
