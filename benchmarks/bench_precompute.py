@@ -61,10 +61,15 @@ class PeakRSS:
         self.peak = max(self.peak, _rss_bytes())
 
 
-def _parity_model(kind: str, resolution_hw: tuple[int, int], device: str):
+def _parity_checkpoint(kind: str, workdir: Path) -> Path:
+    """The parity recipe's weights saved once as a checkpoint, so that every child loads them the
+    user's way (``mvsa.load_model``: memory-mapped, one copy) and its peak RSS is precompute's own."""
     import importlib.util
 
+    import torch
+
     import mvsa
+    from mvsa.checkpoint import save_model
 
     path = SHARED / "parity" / "fill_weights.py"
     if not path.is_file():
@@ -72,12 +77,15 @@ def _parity_model(kind: str, resolution_hw: tuple[int, int], device: str):
     spec = importlib.util.spec_from_file_location("mvsa_parity_fill_weights", path)
     fill = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(fill)
-    model = mvsa.build_model(kind, resolution_hw, init="empty")
-    state = model.state_dict()
-    state.update(fill.fill_state_dict(fill.read_manifest(SHARED / "parity" / f"{kind}_state_dict.tsv")))
-    model.load_state_dict(state, strict=True)
-    del state
-    return model.to(device).eval(), {"name": f"parity-{fill.RECIPE_VERSION}-{kind}", "sha256": None}
+    target = workdir / f"{kind}_parity_{fill.RECIPE_VERSION}.ckpt"
+    if target.is_file():
+        return target
+    model = mvsa.build_model(kind, init="empty")
+    own = model.state_dict()
+    state = fill.fill_state_dict(fill.read_manifest(SHARED / "parity" / f"{kind}_state_dict.tsv"))
+    model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False, assign=True)
+    with torch.no_grad():
+        return save_model(model, target)
 
 
 def child(spec: dict) -> dict:
@@ -92,7 +100,10 @@ def child(spec: dict) -> dict:
     if spec["model"] != "planesweep":
         t0 = time.perf_counter()
         resolution = model_resolution((spec["image_w"], spec["image_h"]), spec["resolution"], None, spec["keep_aspect"])
-        model, info = _parity_model(spec["model"], resolution, spec["device"])
+        import mvsa
+
+        model = mvsa.load_model(spec["checkpoint"], device=spec["device"], resolution=resolution)
+        info = {"name": Path(spec["checkpoint"]).name, "sha256": None}
         build_s = time.perf_counter() - t0
     config = PrecomputeConfig(
         data=Path(spec["capture"]), output=Path(spec["output"]),
@@ -192,6 +203,8 @@ def main() -> None:
     for name in [c for c in args.configs.split(",") if c]:
         model, _, precision = name.partition("-")
         for cache_mb in [2048] + ([0] if name in args.no_cache_for.split(",") else []):
+            if model != "planesweep":
+                base["checkpoint"] = str(_parity_checkpoint(model, args.workdir))
             spec = dict(base, name=name, model=model, precision=precision or "fp32", cache_mb=cache_mb,
                         output=str(args.workdir / f"out_{name}_{cache_mb}"), ground_truth=model == "planesweep")
             result = _run_child(spec)
