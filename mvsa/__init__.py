@@ -49,13 +49,4 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
 
 
-__all__ = [
-    "MVSA",
-    "MVSAConfig",
-    "MVSAInputError",
-    "MVSAInputs",
-    "MVSAPrediction",
-    "UnsupportedResolutionError",
-    "build_model",
-    "load_model",
-]
+__all__ = sorted([*_LAZY, "load_model"])

@@ -128,10 +128,9 @@ def _run_head(head: nn.Sequential, x: torch.Tensor, strip_elements: int = HEAD_S
     scale = head[1].scale_factor
     # With align_corners=True the scale only sets the output size: floor(size * scale).
     out_h, out_w = int(x.shape[-2] * scale), int(x.shape[-1] * scale)
-    if (out_h, out_w) == tuple(x.shape[-2:]):
-        return head[4](head[3](head[2](x)))
-    if out_h <= x.shape[-2]:  # downsampling heads are small: resize whole
-        x = F.interpolate(x, size=(out_h, out_w), mode="bilinear", align_corners=True)
+    if out_h <= x.shape[-2]:  # same size or downsampling: small, run whole
+        if (out_h, out_w) != tuple(x.shape[-2:]):
+            x = F.interpolate(x, size=(out_h, out_w), mode="bilinear", align_corners=True)
         return head[4](head[3](head[2](x)))
     conv, last = head[2], head[4]
     B, C = x.shape[:2]

@@ -136,6 +136,28 @@ class MVSA(nn.Module):
         """Matching features [N, C, H/4, W/4] of normalised images, one frame at a time."""
         return torch.cat([self.matching_model(img[None]) for img in images_n3hw], dim=0)
 
+    def missing_features(
+        self,
+        inputs: MVSAInputs,
+        mono_feats: list[tuple[torch.Tensor, torch.Tensor]] | None = None,
+        ref_matching_feats: torch.Tensor | None = None,
+        src_matching_feats: torch.Tensor | None = None,
+    ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor, torch.Tensor]:
+        """(mono, reference matching [B, C, h, w], source matching [B, M, C, h, w]) features: the
+        given ones as they are, the others computed from ``inputs``' images (matching features
+        one frame at a time, as the official test path)."""
+        if mono_feats is None:
+            mono_feats = self.mono_features(self._need(inputs.ref_image, "ref_image"))
+        if ref_matching_feats is None or src_matching_feats is None:
+            B, M = inputs.batch_size, inputs.num_sources
+            ref_img = self._need(inputs.ref_image, "ref_image")
+            src_img = self._need(inputs.src_images, "src_images")
+            frames = torch.cat([ref_img[:, None], src_img], dim=1).flatten(0, 1)  # [B * (M + 1), 3, H, W]
+            feats = self.matching_features(frames).unflatten(0, (B, M + 1))
+            ref_matching_feats = feats[:, 0] if ref_matching_feats is None else ref_matching_feats
+            src_matching_feats = feats[:, 1:].contiguous() if src_matching_feats is None else src_matching_feats
+        return mono_feats, ref_matching_feats, src_matching_feats
+
     def mono_features(self, image_b3hw: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """The mono DINOv2 layers: list of 6 (tokens [B, (H/16)(W/16), D], cls [B, D])."""
         return self.encoder(image_b3hw)
@@ -154,7 +176,6 @@ class MVSA(nn.Module):
         return_mask: bool = True,
         return_intermediates: bool = False,
         heads: str = "all",
-        features_only: bool = False,
     ) -> dict[str, Any]:
         """One pass of the network (the official ``DepthModel.forward`` without refinement).
 
@@ -166,28 +187,17 @@ class MVSA(nn.Module):
         and the features used (``mono_feats``, ``ref_matching_feats``, ``src_matching_feats``);
         with ``return_intermediates`` also ``cv_feats`` (the 4 CV-ViT (tokens, cls) pairs).
         ``heads="depth_s0"`` runs only the full-resolution depth head (enough for the cascade's
-        intermediate passes); "all" runs the 4 depth and 4 sky heads. ``features_only`` returns
-        just the three feature entries (no cost volume, no depth).
+        intermediate passes); "all" runs the 4 depth and 4 sky heads.
         """
         if heads not in ("all", "depth_s0"):
             raise ValueError(f"heads must be 'all' or 'depth_s0', got {heads!r}")
-        B, M = inputs.batch_size, inputs.num_sources
+        B = inputs.batch_size
         H, W = self.resolution
         if inputs.ref_image is not None and tuple(inputs.ref_image.shape[-2:]) != (H, W):
             raise MVSAInputError(f"forward: images must be {H}x{W} (model.resolution), got {tuple(inputs.ref_image.shape[-2:])}")
-        if mono_feats is None:
-            mono_feats = self.mono_features(self._need(inputs.ref_image, "ref_image"))
-        if ref_matching_feats is None or src_matching_feats is None:
-            ref_img = self._need(inputs.ref_image, "ref_image")
-            src_img = self._need(inputs.src_images, "src_images")
-            frames = torch.cat([ref_img[:, None], src_img], dim=1).flatten(0, 1)
-            feats = self.matching_features(frames).unflatten(0, (B, M + 1))
-            del frames, ref_img, src_img  # 28 MB per 1+7 views at 480x640, not needed again
-            ref_matching_feats = feats[:, 0] if ref_matching_feats is None else ref_matching_feats
-            src_matching_feats = feats[:, 1:].contiguous() if src_matching_feats is None else src_matching_feats
-            del feats
-        if features_only:
-            return {"mono_feats": mono_feats, "ref_matching_feats": ref_matching_feats, "src_matching_feats": src_matching_feats}
+        mono_feats, ref_matching_feats, src_matching_feats = self.missing_features(
+            inputs, mono_feats, ref_matching_feats, src_matching_feats
+        )
 
         geo_dtype = torch.promote_types(inputs.ref_world_T_cam.dtype, torch.float32)
         device_type = inputs.ref_world_T_cam.device.type
@@ -425,13 +435,9 @@ class MVSA(nn.Module):
         ranges = []
         del ref_image, src_images  # only ``inputs`` (resized, normalised) is used from here
         with autocast:
-            if mono_feats is None:
-                mono_feats = self.mono_features(self._need(inputs.ref_image, "ref_image"))
-            if ref_matching_feats is None or src_matching_feats is None:
-                feats = self(inputs, min_depth, max_depth, mono_feats=mono_feats, features_only=True)
-                ref_matching_feats = feats["ref_matching_feats"] if ref_matching_feats is None else ref_matching_feats
-                src_matching_feats = feats["src_matching_feats"] if src_matching_feats is None else src_matching_feats
-                del feats
+            mono_feats, ref_matching_feats, src_matching_feats = self.missing_features(
+                inputs, mono_feats, ref_matching_feats, src_matching_feats
+            )
             # the encoders have run: the images are not needed again (60 MB for 1+7 at 480x640)
             inputs = dataclasses.replace(inputs, ref_image=None, src_images=None)
             for p in range(num_refinements + 1):
