@@ -23,7 +23,6 @@ The official code on this 2-core machine class: hero 16.1-16.5 s, dot 8.5-8.8 s,
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import resource
@@ -33,8 +32,10 @@ import tempfile
 import time
 from pathlib import Path
 
+from parity_weights import SHARED_PARITY, parity_checkpoint
+
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared" / "parity"
+SHARED = SHARED_PARITY
 
 
 def peak_rss_gb() -> float:
@@ -71,27 +72,6 @@ def load_inputs(device, num_sources: int):
         src_pose[0, :, 0, 3] = torch.linspace(0.1, 0.3, num_sources)
         source = "random images (no ../shared)"
     return [t.to(device) for t in (ref, src, K, ref_pose, src_pose)], source
-
-
-def parity_checkpoint(kind: str, directory: Path) -> Path | None:
-    """The parity recipe's weights saved as a checkpoint (so workers load them the user's way)."""
-    fill_path = SHARED / "fill_weights.py"
-    if not fill_path.is_file():
-        return None
-    import torch
-
-    import mvsa
-    from mvsa.checkpoint import save_model
-
-    spec = importlib.util.spec_from_file_location("mvsa_parity_fill_weights", fill_path)
-    fill = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fill)
-    model = mvsa.build_model(kind, (480, 640), init="empty")
-    own = model.state_dict()
-    state = fill.fill_state_dict(fill.read_manifest(SHARED / f"{kind}_state_dict.tsv"))
-    model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False, assign=True)
-    with torch.no_grad():
-        return save_model(model, directory / f"{kind}_parity.ckpt")
 
 
 def build(kind: str, device: str, checkpoint: str | None):

@@ -29,6 +29,8 @@ SHARED = REPO.parent / "shared"
 if str(REPO) not in sys.path:  # run from a checkout: import this repository's packages
     sys.path.insert(0, str(REPO))
 
+from parity_weights import parity_checkpoint  # noqa: E402  (beside this script)
+
 
 def _rss_bytes() -> int:
     with open("/proc/self/status") as f:
@@ -59,33 +61,6 @@ class PeakRSS:
         self._stop.set()
         self._thread.join()
         self.peak = max(self.peak, _rss_bytes())
-
-
-def _parity_checkpoint(kind: str, workdir: Path) -> Path:
-    """The parity recipe's weights saved once as a checkpoint, so that every child loads them the
-    user's way (``mvsa.load_model``: memory-mapped, one copy) and its peak RSS is precompute's own."""
-    import importlib.util
-
-    import torch
-
-    import mvsa
-    from mvsa.checkpoint import save_model
-
-    path = SHARED / "parity" / "fill_weights.py"
-    if not path.is_file():
-        raise SystemExit(f"{path} is missing: the hero benchmark uses the parity recipe's weights from ../shared")
-    spec = importlib.util.spec_from_file_location("mvsa_parity_fill_weights", path)
-    fill = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(fill)
-    target = workdir / f"{kind}_parity_{fill.RECIPE_VERSION}.ckpt"
-    if target.is_file():
-        return target
-    model = mvsa.build_model(kind, init="empty")
-    own = model.state_dict()
-    state = fill.fill_state_dict(fill.read_manifest(SHARED / "parity" / f"{kind}_state_dict.tsv"))
-    model.load_state_dict({k: v for k, v in state.items() if k in own}, strict=False, assign=True)
-    with torch.no_grad():
-        return save_model(model, target)
 
 
 def child(spec: dict) -> dict:
@@ -202,10 +177,14 @@ def main() -> None:
     runs = []
     for name in [c for c in args.configs.split(",") if c]:
         model, _, precision = name.partition("-")
+        checkpoint = None
+        if model != "planesweep":
+            checkpoint = parity_checkpoint(model, args.workdir)
+            if checkpoint is None:
+                raise SystemExit(f"{SHARED / 'parity'} is missing: the {model} benchmark uses the parity recipe's weights")
         for cache_mb in [2048] + ([0] if name in args.no_cache_for.split(",") else []):
-            if model != "planesweep":
-                base["checkpoint"] = str(_parity_checkpoint(model, args.workdir))
             spec = dict(base, name=name, model=model, precision=precision or "fp32", cache_mb=cache_mb,
+                        checkpoint=str(checkpoint) if checkpoint else None,
                         output=str(args.workdir / f"out_{name}_{cache_mb}"), ground_truth=model == "planesweep")
             result = _run_child(spec)
             runs.append((name, cache_mb, result))
