@@ -267,7 +267,8 @@ def test_heuristic_depth_range_fixture_values():
     lo, hi = heuristic_depth_range(ref, src_cam_T_world, fx, 640)
     assert float(lo) == pytest.approx(0.0873464, abs=1e-7)
     assert float(hi) == pytest.approx(23.10968, abs=1e-5)
-    assert torch.equal(lo, torch.tensor(data["min_depth_pass1"]))
+    # recorded on another CPU: last-bit tolerance, far below one plane step (see test_parity)
+    assert torch.allclose(lo, torch.tensor(data["min_depth_pass1"]), rtol=1e-6, atol=0)
     planes = depth_planes(lo, hi, 64)
     assert torch.allclose(planes, torch.tensor(data["depth_planes_pass1_bd"]), rtol=1e-6)
 

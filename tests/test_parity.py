@@ -3,7 +3,15 @@
 Both models are filled with the parity recipe's synthetic weights and fed the recorded case A
 (1 reference + 7 sources, 640x480) exactly as the official code was (normalised images, matching
 K, both pose directions). Every recorded intermediate must agree to a relative error
-(max |ours - official| / max |official|) of 1e-4; the pass-1 depth range and planes exactly.
+(max |ours - official| / max |official|) of 1e-4; the depth ranges and planes to 1e-6 relative,
+and the lowest-cost depths as plane *indices*.
+
+Why not bit equality: the recordings come from one CPU (AVX2). On another family (AVX-512, ARM,
+CUDA) ``torch.exp``'s vectorised kernel rounds the last bit differently (measured: 64/64 planes
+differ, by at most 3.0e-7 relative), and the official code itself reproduces its own recording
+only to ~1e-5 there. 1e-6 is still far below the spacing of neighbouring planes (a factor of
+(max / min) ** (1 / 63), >= 4 % for these ranges), so a plane off by one index fails; and the
+lowest cost is a plane depth, so it is compared as the index of its nearest plane.
 Pass 2 runs with the recorded pass-2 range injected (our cascade's own range differs from it by
 ~1e-6 through ``torch.quantile`` rounding; that is checked separately). The public ``predict``
 path (uint8 images recovered exactly from the recorded ones, K at image resolution,
@@ -25,6 +33,7 @@ from mvsa.depth_range import refine_depth_range
 from mvsa.model import MVSAInputs
 
 TOL = 1e-4
+PLANE_RTOL = 1e-6  # last-bit differences of exp across CPU families; << the plane spacing
 FLIP_FRACTION = 1e-3  # argmax flips allowed in lowest_cost (near-tied planes)
 MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32).reshape(3, 1, 1)
 STD = np.array([0.229, 0.224, 0.225], dtype=np.float32).reshape(3, 1, 1)
@@ -42,6 +51,20 @@ def recovered_uint8(normalised: np.ndarray) -> torch.Tensor:
     u8 = np.rint((normalised * STD + MEAN) * 255)
     assert np.abs((normalised * STD + MEAN) * 255 - u8).max() < 1e-3
     return torch.from_numpy(np.clip(u8, 0, 255).astype(np.uint8))
+
+
+def nearest_plane(depths: np.ndarray, planes: np.ndarray) -> np.ndarray:
+    """Index of the nearest plane (in log depth) of each depth [B, H, W]; planes [B, D]."""
+    log_d = np.log(np.asarray(depths, np.float64))[..., None]  # [B, H, W, 1]
+    log_p = np.log(np.asarray(planes, np.float64))[:, None, None, :]  # [B, 1, 1, D]
+    return np.abs(log_d - log_p).argmin(-1)
+
+
+def assert_planes_close(ours, ref, what: str) -> None:
+    ours = ours.detach().double().cpu().numpy() if isinstance(ours, torch.Tensor) else np.asarray(ours, np.float64)
+    ref = np.asarray(ref, np.float64)
+    assert ours.shape == ref.shape, (what, ours.shape, ref.shape)
+    np.testing.assert_allclose(ours, ref, rtol=PLANE_RTOL, atol=0, err_msg=what)
 
 
 def official_inputs(fx) -> MVSAInputs:
@@ -134,10 +157,10 @@ def test_matching_and_mono_features(case):
 
 def test_depth_ranges_and_planes(case):
     fx, p1 = case["fx"], case["pass1"]
-    # pass 1: the pose heuristic, exactly
-    np.testing.assert_array_equal(p1["min_depth"].numpy(), fx["min_depth_pass1"])
-    np.testing.assert_array_equal(p1["max_depth"].numpy(), fx["max_depth_pass1"])
-    np.testing.assert_array_equal(p1["depth_planes_bd"].numpy(), fx["depth_planes_pass1_bd"])
+    # pass 1: the pose heuristic (to the last bits of exp/log on this CPU)
+    assert_planes_close(p1["min_depth"], fx["min_depth_pass1"], "pass-1 min depth")
+    assert_planes_close(p1["max_depth"], fx["max_depth_pass1"], "pass-1 max depth")
+    assert_planes_close(p1["depth_planes_bd"], fx["depth_planes_pass1_bd"], "pass-1 planes")
     # pass 2: the cascade rule on our pass-1 depth (equal to float rounding of the quantiles)
     lo, hi = refine_depth_range(p1["depth_pred_s0_b1hw"], p1["min_depth"], p1["max_depth"])
     assert rel_err(lo, fx["min_depth_pass2"]) <= 1e-5 and rel_err(hi, fx["max_depth_pass2"]) <= 1e-5
@@ -147,16 +170,31 @@ def test_depth_ranges_and_planes(case):
         torch.from_numpy(fx["max_depth_pass1"]),
     )
     assert rel_err(lo, fx["min_depth_pass2"]) <= 1e-6 and rel_err(hi, fx["max_depth_pass2"]) <= 1e-6
-    # with the recorded pass-2 range, planes are exact
-    np.testing.assert_array_equal(case["injected"]["depth_planes_bd"].numpy(), fx["depth_planes_pass2_bd"])
+    # with the recorded pass-2 range, the planes follow from it
+    assert_planes_close(case["injected"]["depth_planes_bd"], fx["depth_planes_pass2_bd"], "pass-2 planes")
+
+
+def test_plane_tolerance_catches_an_index_shift(case):
+    """The 1e-6 tolerance is not loose enough to accept planes shifted by one index."""
+    planes = case["fx"]["depth_planes_pass1_bd"].astype(np.float64)
+    shifted = np.concatenate([planes[:, 1:], planes[:, -1:] * planes[:, -1:] / planes[:, -2:-1]], axis=1)
+    with pytest.raises(AssertionError):
+        assert_planes_close(shifted, planes, "shifted planes")
+    lowest = case["fx"]["lowest_cost_pass1_bhw"]
+    index = nearest_plane(lowest, planes)
+    below_top = index < planes.shape[1] - 1
+    one_up = nearest_plane(lowest * planes[0, 1] / planes[0, 0], planes)
+    assert below_top.any() and (one_up[below_top] == index[below_top] + 1).all()
 
 
 def test_cost_volume_lowest_cost_and_mask(case):
     fx, p1, inj = case["fx"], case["pass1"], case["injected"]
     assert rel_err(p1["cost_volume_bdhw"], fx["cost_volume_pass1_bdhw"]) <= TOL
     for out, name in ((p1, "pass1"), (inj, "pass2")):
-        lowest = out["lowest_cost_bhw"].numpy()
-        ref = fx[f"lowest_cost_{name}_bhw"]
+        # the lowest cost is a plane's depth: compare which plane (values differ in the last bits)
+        planes = out["depth_planes_bd"].double().numpy()
+        lowest = nearest_plane(out["lowest_cost_bhw"].numpy(), planes)
+        ref = nearest_plane(fx[f"lowest_cost_{name}_bhw"], fx[f"depth_planes_{name}_bd"])
         assert lowest.shape == ref.shape
         assert (lowest != ref).mean() <= FLIP_FRACTION, f"{name}: {(lowest != ref).sum()} argmax flips"
         if case["kind"] == "hero":
