@@ -67,7 +67,7 @@ def child(spec: dict) -> dict:
     """One configuration, in this (fresh) process."""
     import torch
 
-    from mvsa_splat.precompute import PrecomputeConfig, model_resolution, run_precompute
+    from mvsa_splat.precompute.run import PrecomputeConfig, model_resolution, run_precompute
 
     torch.set_num_threads(spec["threads"])
     model = info = None
@@ -127,7 +127,7 @@ def _accuracy(capture: Path, output: Path) -> dict:
 
 def _synth(root: Path, views: int, width: int, height: int) -> Path:
     if not (root / "transforms.json").is_file():
-        from mvsa_splat.captures import synthesize_capture
+        from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
         synthesize_capture(root, scene="room", views=views, width=width, height=height, seed=0, colmap=False,
                            nthreads=1, overwrite=True)

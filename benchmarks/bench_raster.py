@@ -20,7 +20,7 @@ import time
 
 import torch
 
-from mvsa_splat.raster_cpu import rasterization, rasterize_dense_reference
+from mvsa_splat.raster.tiles import rasterization, rasterize_dense_reference
 
 
 def make_scene(n: int, width: int, height: int, device: str = "cpu", seed: int = 0):

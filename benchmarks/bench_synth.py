@@ -29,7 +29,7 @@ def main() -> None:
     tick = time.perf_counter()
     import open3d  # noqa: F401  - import time is reported separately
 
-    from mvsa_splat.captures.synth import synthesize_capture
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
     print(f"imports: {time.perf_counter() - tick:.1f} s; cpu cores visible: {os.cpu_count()}")
     base = args.keep or Path(tempfile.mkdtemp(prefix="bench_synth_"))

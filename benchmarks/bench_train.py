@@ -66,7 +66,7 @@ class BenchConfig:
 
 
 def _synthesize(cfg: BenchConfig) -> Path:
-    from mvsa_splat.captures.synth import synthesize_capture
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
     root = cfg.out / f"{cfg.scene}_{cfg.views}v_{cfg.width}x{cfg.height}_s{cfg.seed}"
     if not (root / "transforms.json").is_file():
@@ -80,7 +80,7 @@ def _planesweep_maps(root: Path, width: int, height: int) -> Optional[Path]:
     if (output / "mvsa_index.json").is_file() and len(list((output / "depth").glob("*.npy"))) > 0:
         return output
     try:
-        from mvsa_splat.precompute import PrecomputeConfig, run_precompute
+        from mvsa_splat.precompute.run import PrecomputeConfig, run_precompute
     except ImportError as error:  # precompute not available: skip this run
         print(f"planesweep maps skipped: {error}")
         return None
@@ -93,7 +93,7 @@ def _planesweep_maps(root: Path, width: int, height: int) -> Optional[Path]:
 
 
 def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: bool, name: str):
-    from mvsa_splat.config import mvsa_splatfacto
+    from mvsa_splat.splat.method_configs import mvsa_splatfacto
 
     config = copy.deepcopy(mvsa_splatfacto.config)
     config.experiment_name = name
@@ -186,7 +186,7 @@ def _map_error(root: Path, maps: Path) -> float:
 
 def main(cfg: BenchConfig) -> dict:
     torch.set_num_threads(cfg.threads)
-    from mvsa_splat.data import write_maps_from_ground_truth
+    from mvsa_splat.splat.datamanager import write_maps_from_ground_truth
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     root = _synthesize(cfg)

@@ -12,10 +12,10 @@ import sys
 
 # subcommand -> (module, one-line description)
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
-    "synth": ("mvsa_splat.captures.synth_cli", "Render a synthetic capture with ground truth depth, normals and mesh."),
-    "precompute": ("mvsa_splat.precompute", "Run MVSA for every training view of a capture: depth, normal, confidence."),
-    "mesh": ("mvsa_splat.mesh", "Extract a mesh from a trained Splatfacto model or from precomputed depths."),
-    "compare": ("mvsa_splat.compare", "Compare meshes with a reference mesh: accuracy, completion, F-score, report."),
+    "synth": ("mvsa_splat.captures.synthetic.cli", "Render a synthetic capture with ground truth depth, normals and mesh."),
+    "precompute": ("mvsa_splat.precompute.run", "Run MVSA for every training view of a capture: depth, normal, confidence."),
+    "mesh": ("mvsa_splat.meshing.extract", "Extract a mesh from a trained Splatfacto model or from precomputed depths."),
+    "compare": ("mvsa_splat.meshing.compare", "Compare meshes with a reference mesh: accuracy, completion, F-score, report."),
     "demo": ("mvsa_splat.demo", "The main job end to end on a built-in synthetic capture."),
 }
 

@@ -30,7 +30,7 @@ VIEWS, WIDTH, HEIGHT = 8, 96, 72
 
 @pytest.fixture(scope="module")
 def room(tmp_path_factory) -> Path:
-    from mvsa_splat.captures.synth import synthesize_capture
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
     root = tmp_path_factory.mktemp("room") / "capture"
     synthesize_capture(root, scene="room", views=VIEWS, width=WIDTH, height=HEIGHT, points=500, seed=1)
@@ -228,7 +228,7 @@ def test_ground_truth_is_described_and_found(room):
 def test_middlebury_depth_follows_the_disparity_formula_and_the_cameras(tmp_path):
     import skimage.data
 
-    from mvsa_splat.captures import middlebury_motorcycle
+    from mvsa_splat.captures.synthetic.middlebury import middlebury_motorcycle
 
     capture = middlebury_motorcycle(tmp_path / "mb")
     assert capture.stems == ["motorcycle_left", "motorcycle_right"]
@@ -254,7 +254,7 @@ def test_middlebury_depth_follows_the_disparity_formula_and_the_cameras(tmp_path
 def test_middlebury_without_the_data_says_so(tmp_path, monkeypatch):
     import skimage.data
 
-    from mvsa_splat.captures import middlebury_motorcycle
+    from mvsa_splat.captures.synthetic.middlebury import middlebury_motorcycle
 
     def offline():
         raise ConnectionError("no network")

@@ -10,9 +10,9 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from mvsa_splat import compare
-from mvsa_splat.compare import CompareConfig, MeshFileError
-from mvsa_splat.mesh_render import PinholeView, look_at, orbit_views, render_mesh
+from mvsa_splat.meshing import compare, metrics
+from mvsa_splat.meshing.compare import CompareConfig, MeshFileError
+from mvsa_splat.meshing.render import PinholeView, look_at, orbit_views, render_mesh
 
 SAMPLES = 20_000
 
@@ -29,21 +29,21 @@ def grid_plane(n: int, x0: float = 0.0, x1: float = 1.0, y0: float = 0.0, y1: fl
 
 
 def samples_of(mesh, seed=0, count=SAMPLES):
-    return compare.sample_mesh(mesh, count, seed)
+    return metrics.sample_mesh(mesh, count, seed)
 
 
 def metrics_of(pred, ref, threshold=0.05, count=SAMPLES):
-    return compare.compute_metrics(samples_of(pred, count=count), samples_of(ref, count=count), threshold)[0]
+    return metrics.compute_metrics(samples_of(pred, count=count), samples_of(ref, count=count), threshold)[0]
 
 
 def test_sampling_is_uniform_by_area_and_seeded():
     # two triangles, the second with 3x the area: it must get ~3/4 of the samples
     vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [2, 0, 0], [5, 0, 0], [2, 1, 0]], float)
     triangles = np.array([[0, 1, 2], [3, 4, 5]])
-    s = compare.sample_surface(vertices, triangles, SAMPLES, seed=3)
+    s = metrics.sample_surface(vertices, triangles, SAMPLES, seed=3)
     assert abs(np.mean(s.points[:, 0] >= 2.0) - 0.75) < 0.015
     assert np.allclose(np.abs(s.normals[:, 2]), 1.0)
-    again = compare.sample_surface(vertices, triangles, SAMPLES, seed=3)
+    again = metrics.sample_surface(vertices, triangles, SAMPLES, seed=3)
     assert np.array_equal(s.points, again.points)
     # uniform inside a triangle: the centroid of the samples of triangle 0 is the centroid (1/3, 1/3)
     first = s.points[s.points[:, 0] < 2.0]
@@ -114,8 +114,8 @@ def test_normal_consistency_of_a_tilted_plane():
 
 def test_fscore_curve_matches_metrics():
     ref, pred = grid_plane(10), grid_plane(7, z=0.02)
-    m, d_pred, d_ref = compare.compute_metrics(samples_of(pred), samples_of(ref), 0.021)
-    curve = compare.fscore_curve(d_pred, d_ref, np.array([0.019, 0.021]))
+    m, d_pred, d_ref = metrics.compute_metrics(samples_of(pred), samples_of(ref), 0.021)
+    curve = metrics.fscore_curve(d_pred, d_ref, np.array([0.019, 0.021]))
     assert curve[0] == 0.0 and curve[1] == pytest.approx(m.fscore)
 
 
@@ -165,22 +165,22 @@ def test_visible_mask_frustum_and_occlusion():
     pose = look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
     view = PinholeView(K, pose, width, height)
     occluder = grid_plane(2, -0.2, 0.2, -0.2, 0.2, z=0.5)
-    scene = compare.raycasting_scene(grid_plane(4, -1, 1, -1, 1) + occluder)
+    scene = metrics.raycasting_scene(grid_plane(4, -1, 1, -1, 1) + occluder)
     g = np.linspace(-0.975, 0.975, 40)  # no point on a boundary (0.4, 0.5)
     gx, gy = np.meshgrid(g, g)
     points = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
-    seen = compare.visible_mask(points, [view], scene, margin=0.01)
+    seen = metrics.visible_mask(points, [view], scene, margin=0.01)
     in_frustum = (np.abs(points[:, 0]) < 0.5) & (np.abs(points[:, 1]) < 0.5)
     hidden = (np.abs(points[:, 0]) < 0.4) & (np.abs(points[:, 1]) < 0.4)
     assert np.array_equal(seen, in_frustum & ~hidden)
     # a point in front of the occluder (between it and the camera) is visible
-    assert compare.visible_mask(np.array([[0.0, 0.0, 0.7]]), [view], scene, margin=0.01).all()
+    assert metrics.visible_mask(np.array([[0.0, 0.0, 0.7]]), [view], scene, margin=0.01).all()
     # a depth limit below the plane's distance (1) hides it, above keeps it
-    assert not compare.visible_mask(points, [view], scene, margin=0.01, max_depth=0.9).any()
-    assert np.array_equal(compare.visible_mask(points, [view], scene, margin=0.01, max_depth=1.1), seen)
+    assert not metrics.visible_mask(points, [view], scene, margin=0.01, max_depth=0.9).any()
+    assert np.array_equal(metrics.visible_mask(points, [view], scene, margin=0.01, max_depth=1.1), seen)
     # a second camera that sees everything adds the rest of the plane
     wide = PinholeView(np.array([[10.0, 0, 50], [0, 10.0, 50], [0, 0, 1]]), look_at(np.array([0.0, 0.0, 0.3]), np.zeros(3), np.array([0.0, 1.0, 0.0])), width, height)
-    assert compare.visible_mask(points, [view, wide], scene, margin=0.01).all()
+    assert metrics.visible_mask(points, [view, wide], scene, margin=0.01).all()
 
 
 def test_culling_ignores_what_no_camera_saw(tmp_path, monkeypatch):
@@ -228,13 +228,13 @@ def test_cli_writes_the_report(tmp_path, capsys):
     out = tmp_path / "report"
     compare.main(["--reference", str(ref), "--meshes", str(near), str(far), "--labels", "near", "far one",
                   "--samples", "5000", "--threshold", "0.1", "--render-size", "64", "48", "--report", str(out)])
-    metrics = json.loads((out / "metrics.json").read_text())
-    assert list(metrics) == ["near", "far one"]
-    for values in metrics.values():
-        assert set(values) == set(compare.METRIC_NAMES)
+    written = json.loads((out / "metrics.json").read_text())
+    assert list(written) == ["near", "far one"]
+    for values in written.values():
+        assert set(values) == set(metrics.METRIC_NAMES)
         assert all(isinstance(v, float) for v in values.values())
-    assert metrics["near"]["fscore"] > 0.95 and metrics["far one"]["fscore"] == 0.0
-    assert metrics["far one"]["accuracy"] == pytest.approx(0.2, rel=0.05)
+    assert written["near"]["fscore"] > 0.95 and written["far one"]["fscore"] == 0.0
+    assert written["far one"]["accuracy"] == pytest.approx(0.2, rel=0.05)
     settings = json.loads((out / "settings.json").read_text())
     assert settings["threshold"] == 0.1 and settings["samples"] == 5000
     md, page = (out / "report.md").read_text(), (out / "report.html").read_text()

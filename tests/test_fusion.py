@@ -8,9 +8,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from mvsa_splat import compare, fusion
-from mvsa_splat.fusion import DepthView, FusionError
-from mvsa_splat.mesh_render import PinholeView, look_at, pixel_rays
+from mvsa_splat.meshing import compare, metrics
+from mvsa_splat.meshing import fusion
+from mvsa_splat.meshing.fusion import DepthView, FusionError
+from mvsa_splat.meshing.render import PinholeView, look_at, pixel_rays
 
 SAMPLES = 20_000
 VOXEL = 0.05
@@ -45,19 +46,19 @@ def true_depth(scene: o3d.t.geometry.RaycastingScene, view: PinholeView) -> np.n
 
 def depth_views(scale: float = 1.0, K_shift: float = 0.0):
     mesh, views = room_mesh(scale), room_views(scale)
-    scene = compare.raycasting_scene(mesh)
+    scene = metrics.raycasting_scene(mesh)
     shift = np.array([[0, 0, K_shift], [0, 0, K_shift], [0, 0, 0]])
     return mesh, views, scene, [DepthView(true_depth(scene, v), v.K + shift, v.world_T_cam) for v in views]
 
 
 def seen_metrics(fused, mesh, views, scene, threshold):
     """Metrics restricted to what the cameras saw (the room's hidden parts are not fused)."""
-    ref, pred = compare.sample_mesh(mesh, SAMPLES), compare.sample_mesh(fused, SAMPLES)
-    keep_ref = compare.visible_mask(ref.points, views, scene, threshold)
-    keep_pred = compare.visible_mask(pred.points, views, scene, threshold)
-    return compare.compute_metrics(
-        compare.SurfaceSamples(pred.points[keep_pred], pred.normals[keep_pred]),
-        compare.SurfaceSamples(ref.points[keep_ref], ref.normals[keep_ref]),
+    ref, pred = metrics.sample_mesh(mesh, SAMPLES), metrics.sample_mesh(fused, SAMPLES)
+    keep_ref = metrics.visible_mask(ref.points, views, scene, threshold)
+    keep_pred = metrics.visible_mask(pred.points, views, scene, threshold)
+    return metrics.compute_metrics(
+        metrics.SurfaceSamples(pred.points[keep_pred], pred.normals[keep_pred]),
+        metrics.SurfaceSamples(ref.points[keep_ref], ref.normals[keep_ref]),
         threshold,
     )[0]
 
@@ -182,7 +183,8 @@ def half_resolution(depth: np.ndarray) -> np.ndarray:
 
 def test_precomputed_depths_of_a_synthetic_capture_through_compare(tmp_path):
     """Half-resolution 'precomputed' true depths of a `synth` capture -> TSDF -> `compare --cull-to-views`."""
-    from mvsa_splat.captures import load_capture, synthesize_capture
+    from mvsa_splat.captures import load_capture
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
     root = tmp_path / "room"
     synthesize_capture(root, scene="room", views=10, width=96, height=72, seed=0, points=200)

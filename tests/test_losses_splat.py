@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from mvsa_splat import losses
-from mvsa_splat.data import convert_normals, downscale_maps, masked_area_downscale, resize_maps
+from mvsa_splat.splat import losses
+from mvsa_splat.splat.datamanager import convert_normals, downscale_maps, masked_area_downscale, resize_maps
 
 torch.set_num_threads(2)
 
@@ -39,7 +39,7 @@ def _plane_depth(width: int, height: int, K: torch.Tensor, normal: torch.Tensor,
 
 
 def test_defaults_are_read_from_the_yaml_file():
-    from mvsa_splat.model import MVSASplatfactoModelConfig
+    from mvsa_splat.splat.model import MVSASplatfactoModelConfig
 
     defaults = losses.load_loss_defaults()
     cfg = MVSASplatfactoModelConfig()
@@ -211,7 +211,7 @@ def test_a_plane_of_gaussians_renders_the_planes_normal_and_depth():
     from nerfstudio.cameras.cameras import Cameras
     from nerfstudio.data.scene_box import SceneBox
 
-    from mvsa_splat.model import MVSASplatfactoModelConfig
+    from mvsa_splat.splat.model import MVSASplatfactoModelConfig
 
     width, height, f = 48, 36, 40.0
     n_gl = _unit(0.3, 0.2, 1.0)  # world = OpenGL camera frame (identity pose); faces the camera at z > plane

@@ -8,8 +8,10 @@ import shutil
 import numpy as np
 import pytest
 
-from mvsa_splat.captures import load_capture, synthesize_capture
-from mvsa_splat.mesh import MeshConfig, MeshError, capture_from_ns, file_frame_map, parse_every, run
+from mvsa_splat.captures import load_capture
+
+from mvsa_splat.captures.synthetic.synth import synthesize_capture
+from mvsa_splat.meshing.extract import MeshConfig, MeshError, capture_from_ns, file_frame_map, parse_every, run
 
 
 @pytest.fixture(scope="module")

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import pytest
 
-from mvsa_splat.captures import load_capture, synthesize_capture
-from mvsa_splat.compare import (
+from mvsa_splat.captures import load_capture
+
+from mvsa_splat.captures.synthetic.synth import synthesize_capture
+from mvsa_splat.meshing.compare import (
     SurfaceSamples,
     compute_metrics,
     load_mesh,
@@ -25,7 +27,7 @@ from mvsa_splat.compare import (
     views_from_capture,
     visible_mask,
 )
-from mvsa_splat.data import write_maps_from_ground_truth
+from mvsa_splat.splat.datamanager import write_maps_from_ground_truth
 
 SCALE = 37.0
 

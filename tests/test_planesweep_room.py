@@ -9,7 +9,8 @@ from PIL import Image
 
 from mvsa.frames import select_sources
 from mvsa.planesweep import PlaneSweep
-from mvsa_splat.captures import load_capture, synthesize_capture
+from mvsa_splat.captures import load_capture
+from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,7 @@ VIEWS, WIDTH, HEIGHT = 6, 64, 48
 
 
 def _synth(root: Path, scale: float = 1.0) -> Path:
-    from mvsa_splat.captures.synth import synthesize_capture
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
     synthesize_capture(root, scene="room", views=VIEWS, width=WIDTH, height=HEIGHT, points=400, seed=3,
                        scale=scale, colmap=False)
@@ -29,7 +29,7 @@ def _synth(root: Path, scale: float = 1.0) -> Path:
 def captures(tmp_path_factory) -> dict:
     """Tiny synthetic rooms: unscaled and x37, both with oracle maps (3 % noise, same seed), and
     one without maps."""
-    from mvsa_splat.data import write_maps_from_ground_truth
+    from mvsa_splat.splat.datamanager import write_maps_from_ground_truth
 
     base = tmp_path_factory.mktemp("captures")
     out = {"plain": _synth(base / "room"), "scaled": _synth(base / "room37", scale=37.0)}
@@ -40,7 +40,7 @@ def captures(tmp_path_factory) -> dict:
 
 
 def _pipeline(data: Path, **model_overrides):
-    from mvsa_splat.config import mvsa_splatfacto
+    from mvsa_splat.splat.method_configs import mvsa_splatfacto
 
     config = copy.deepcopy(mvsa_splatfacto.config)
     for key, value in model_overrides.items():
@@ -70,7 +70,7 @@ def test_entry_points_register_both_methods_with_descriptions():
 
 
 def test_config_module_does_not_import_nerfstudio_method_configs():
-    code = "import sys, mvsa_splat.config; print('nerfstudio.configs.method_configs' in sys.modules)"
+    code = "import sys, mvsa_splat.splat.method_configs; print('nerfstudio.configs.method_configs' in sys.modules)"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     assert result.stdout.strip().splitlines()[-1] == "False"
@@ -80,7 +80,7 @@ def test_config_module_does_not_import_nerfstudio_method_configs():
 
 
 def test_capture_without_maps_gets_one_clear_error(captures):
-    from mvsa_splat.data import MissingMVSAMapsError
+    from mvsa_splat.splat.datamanager import MissingMVSAMapsError
 
     with pytest.raises(MissingMVSAMapsError, match=r"run `mvsa_splat precompute --data .*bare`"):
         _pipeline(captures["bare"])
@@ -117,7 +117,7 @@ def test_seed_colours_and_lpips_are_set_up_on_cpu(captures, monkeypatch, tmp_pat
 def test_maps_arrive_in_nerfstudio_units_and_the_render_frame(captures):
     """Depth x dataparser scale; the MVSA normals agree with the normals of the MVSA depth computed
     with the nerfstudio camera (so both are in the frame the model renders normals in)."""
-    from mvsa_splat.losses import normals_from_rendered_depth
+    from mvsa_splat.splat.losses import normals_from_rendered_depth
 
     pipeline = _pipeline(captures["plain"])
     dm = pipeline.datamanager

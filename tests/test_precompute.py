@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import torch
 
-from mvsa_splat import precompute_io as pio
-from mvsa_splat.confidence import ConsistencyThresholds, consistency_confidence, consistency_counts
-from mvsa_splat.feature_cache import FeatureCache
-from mvsa_splat.precompute import SelectionError, model_resolution, parse_frames
+from mvsa_splat.precompute import maps_folder as pio
+from mvsa_splat.precompute.confidence import ConsistencyThresholds, consistency_confidence, consistency_counts
+from mvsa_splat.precompute.feature_cache import FeatureCache
+from mvsa_splat.precompute.run import SelectionError, model_resolution, parse_frames
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
@@ -55,7 +55,7 @@ def test_model_resolution_options():
 def test_default_budget_per_model():
     from types import SimpleNamespace
 
-    from mvsa_splat.precompute import PrecomputeConfig, budget_pixels, budget_text
+    from mvsa_splat.precompute.run import PrecomputeConfig, budget_pixels, budget_text
 
     small, large = SimpleNamespace(width=160, height=120), SimpleNamespace(width=1920, height=1080)
     mvsa_cfg = PrecomputeConfig(data=Path("x"))
@@ -180,7 +180,7 @@ SUBSET = ["--frames", "0:10"]  # the sources come from all 40 views
 
 
 def _synth(root: Path, **overrides) -> Path:
-    from mvsa_splat.captures import synthesize_capture
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
     kwargs = dict(ROOM, **overrides)
     synthesize_capture(root, colmap=False, nthreads=1, **kwargs)
@@ -188,7 +188,7 @@ def _synth(root: Path, **overrides) -> Path:
 
 
 def _precompute(*args: str):
-    from mvsa_splat.precompute import main
+    from mvsa_splat.precompute.run import main
 
     return main([str(a) for a in args])
 
@@ -414,7 +414,7 @@ def _parity_fill_module():
 def test_hero_with_parity_weights_end_to_end(tmp_path):
     import mvsa
     from mvsa.checkpoint import save_model
-    from mvsa_splat.precompute_model import file_sha256
+    from mvsa_splat.precompute.estimator import file_sha256
 
     tiny = _synth(tmp_path / "tiny", views=3, width=128, height=96)
     fill = _parity_fill_module()

@@ -8,8 +8,8 @@ import pytest
 import torch
 from gsplat.cuda._torch_impl import _fully_fused_projection, _quat_scale_to_covar_preci, _spherical_harmonics
 
-from mvsa_splat.raster_cpu import RasterizationError, rasterization, rasterize_dense_reference
-from mvsa_splat.raster_cpu_project import project_gaussians, sh_colors
+from mvsa_splat.raster.tiles import RasterizationError, rasterization, rasterize_dense_reference
+from mvsa_splat.raster.project import project_gaussians, sh_colors
 
 W, H, F = 64, 48, 55.0
 
@@ -269,7 +269,7 @@ def test_unsupported_arguments_raise_clear_errors(kwargs, message):
 
 
 def test_get_rasterization_picks_ours_without_a_working_gsplat_cuda():
-    from mvsa_splat.raster_select import get_rasterization, gsplat_cuda_works
+    from mvsa_splat.raster.select import get_rasterization, gsplat_cuda_works
 
     assert get_rasterization("cpu") is rasterization
     assert get_rasterization(torch.device("cpu")) is rasterization

@@ -15,7 +15,7 @@ WIDTH, HEIGHT = 64, 48
 
 
 def _synth(root: Path, **kwargs) -> Path:
-    from mvsa_splat.captures.synth import synthesize_capture
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
 
     options = dict(scene="room", views=4, width=WIDTH, height=HEIGHT, points=300, seed=2, colmap=False)
     options.update(kwargs)
@@ -149,7 +149,7 @@ def test_each_scene_spans_its_depth_range(scene, low, high, tmp_path):
 
 
 def test_cli_writes_a_capture_and_prints_the_timing(tmp_path, capsys):
-    from mvsa_splat.captures.synth_cli import main
+    from mvsa_splat.captures.synthetic.cli import main
 
     out = tmp_path / "cli"
     main([str(out), "--scene", "objects", "--views", "2", "--width", "32", "--height", "24", "--points", "20", "--no-colmap"])

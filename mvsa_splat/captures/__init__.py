@@ -1,4 +1,7 @@
-"""Captures: read nerfstudio / COLMAP captures into one plain-data `Capture`, render synthetic ones.
+"""Captures: read nerfstudio / COLMAP captures into one plain-data `Capture`.
+
+Synthetic captures (`mvsa_splat synth`) and the Middlebury motorcycle live in `captures.synthetic`,
+which builds on this package (never the other way round).
 
 Conventions: world_T_cam is camera-to-world in the OpenCV camera frame (x right, y down, z forward);
 K is at the image resolution with pixel centres at +0.5 (COLMAP/nerfstudio); depth is z along the
@@ -20,17 +23,8 @@ from .capture import (
 )
 from .colmap_reader import read_colmap, write_colmap_capture
 from .load import load_capture
-from .middlebury import middlebury_motorcycle
 from .nerfstudio_reader import read_nerfstudio, write_nerfstudio_capture
 from .undistort import undistort_frame, undistorted_frame, undistorted_K
-
-
-def synthesize_capture(*args, **kwargs):
-    """Render a synthetic capture with ground truth (see `mvsa_splat.captures.synth.synthesize_capture`)."""
-    from .synth import synthesize_capture as _synthesize
-
-    return _synthesize(*args, **kwargs)
-
 
 __all__ = [
     "CAMERA_MODELS",
@@ -40,12 +34,10 @@ __all__ = [
     "Frame",
     "GroundTruth",
     "load_capture",
-    "middlebury_motorcycle",
     "opencv_to_opengl_c2w",
     "opengl_to_opencv_c2w",
     "read_colmap",
     "read_nerfstudio",
-    "synthesize_capture",
     "undistort_frame",
     "undistorted_K",
     "undistorted_frame",

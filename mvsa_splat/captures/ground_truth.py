@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-# atomic_save_npy is re-exported: synth, middlebury and mvsa_splat.data import both from here.
+# atomic_save_npy is re-exported: synth, middlebury and mvsa_splat.splat.datamanager import both from here.
 from mvsa.atomic_io import atomic_save_npy, atomic_write_text  # noqa: F401
 
 from .capture import CaptureError, GroundTruth

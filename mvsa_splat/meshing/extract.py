@@ -4,7 +4,7 @@ From a model (``--load-config outputs/.../config.yml``): every selected training
 (colour + expected depth, masked where the accumulated alpha is low), the cameras and depths are
 taken back from nerfstudio's dataparser frame (OpenGL camera, transformed and scaled poses) to the
 capture's own frame and units (OpenCV camera, world_T_cam), and the views are fused one at a time
-with `mvsa_splat.fusion` (TSDF or Poisson). The mesh is therefore in the capture's original units
+with `mvsa_splat.meshing.fusion` (TSDF or Poisson). The mesh is therefore in the capture's original units
 and frame, and the sidecar ``<mesh>.json`` records what was undone.
 
 From depths (``--from-depths CAPTURE/mvsa``): the precomputed MVSA depth maps are fused directly,
@@ -23,7 +23,7 @@ import numpy as np
 import tyro
 
 from mvsa.geometry import opengl_to_opencv_pose
-from mvsa_splat.fusion import DepthView, fuse_depths_tsdf, params_dict, poisson_from_depths, resolve_params, write_mesh
+from mvsa_splat.meshing.fusion import DepthView, fuse_depths_tsdf, params_dict, poisson_from_depths, resolve_params, write_mesh
 
 
 class MeshError(ValueError):
@@ -200,7 +200,7 @@ def run(config: MeshConfig) -> Path:
     info: dict = {"method": config.method, "units": "capture units", "frame": "capture world frame"}
     metres_per_unit = config.metres_per_unit
     if config.from_depths is not None:
-        from mvsa_splat.fusion import iter_precomputed_views
+        from mvsa_splat.meshing.fusion import iter_precomputed_views
 
         mvsa_dir = config.from_depths
         if not (mvsa_dir / "depth").is_dir():

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .capture import Capture, CaptureError, Frame, intrinsics_matrix
+from ..capture import Capture, CaptureError, Frame, intrinsics_matrix
 
 FOCAL_PX = 994.978
 CX_PX, CY_PX = 311.193, 254.877
@@ -65,9 +65,9 @@ def middlebury_motorcycle(cache_dir: str | Path, overwrite: bool = False) -> Cap
     """
     import cv2
 
-    from .ground_truth import atomic_save_npy, read_ground_truth, write_ground_truth_json
-    from .load import load_capture
-    from .nerfstudio_reader import write_nerfstudio_capture
+    from ..ground_truth import atomic_save_npy, read_ground_truth, write_ground_truth_json
+    from ..load import load_capture
+    from ..nerfstudio_reader import write_nerfstudio_capture
 
     root = Path(cache_dir)
     cached = read_ground_truth(root) if (root / "transforms.json").is_file() else None

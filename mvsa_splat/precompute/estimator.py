@@ -18,7 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mvsa_splat.feature_cache import FeatureCache
+from mvsa_splat.precompute.feature_cache import FeatureCache
 
 CHECKPOINT_ENV = "MVSA_CHECKPOINT"
 OFFICIAL_WEIGHTS = (

@@ -1,7 +1,7 @@
 """MVSASplatfactoModel: Splatfacto regularised by MVSA depths and normals, trainable on a CPU.
 
 What it changes in nerfstudio's SplatfactoModel (1.1.5, gsplat 1.4):
-- rasterises with gsplat on CUDA and with ``mvsa_splat.raster_cpu`` (the same signature, pure
+- rasterises with gsplat on CUDA and with ``mvsa_splat.raster.tiles`` (the same signature, pure
   PyTorch, tile-based) elsewhere (``--pipeline.model.rasterizer``);
 - does itself what Splatfacto hard-codes with ``.cuda()`` (seed-point colours, intrinsics), in this
   subclass only, and builds the view matrix without ``torch.compile`` (slow to compile on CPUs);
@@ -9,7 +9,7 @@ What it changes in nerfstudio's SplatfactoModel (1.1.5, gsplat 1.4):
   facing the camera, OpenCV camera frame) in *one* rasterisation: the SH colours are evaluated
   first and the normals ride along as three extra colour channels;
 - adds the depth, normal, depth-normal (VCR-GauS weighted) and flattening terms of
-  ``mvsa_splat.losses``, each logged as its own entry of the loss dict (weighted) and of the
+  ``mvsa_splat.splat.losses``, each logged as its own entry of the loss dict (weighted) and of the
   metrics dict (raw, ``mvsa/...``); ``--pipeline.model.regularise False`` turns them all off and
   renders exactly as Splatfacto does (plain splatfacto on the same rasteriser, for comparisons);
 - LPIPS: torchmetrics downloads AlexNet when it is built; without the weights in the torch hub
@@ -29,8 +29,8 @@ import torch.nn.functional as F
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
 
-from mvsa_splat import losses
-from mvsa_splat.data import MAP_KEYS, batch_maps, downscale_maps, nearest_resize, resize_maps
+from mvsa_splat.splat import losses
+from mvsa_splat.splat.datamanager import MAP_KEYS, batch_maps, downscale_maps, nearest_resize, resize_maps
 
 
 def masked_area_mean(mask: torch.Tensor, factor: int) -> torch.Tensor:
@@ -198,7 +198,7 @@ class MVSASplatfactoModel(SplatfactoModel):
         if choice == "gsplat":
             from gsplat.rendering import rasterization
         else:
-            from mvsa_splat.raster_cpu import rasterization
+            from mvsa_splat.raster.tiles import rasterization
         return rasterization
 
     def _needed_renders(self) -> Tuple[bool, bool]:

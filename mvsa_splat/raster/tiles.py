@@ -33,7 +33,7 @@ from typing import Callable, Dict, Optional, Tuple
 import torch
 from torch import Tensor
 
-from mvsa_splat.raster_cpu_project import project_gaussians, sh_colors, tile_ranges
+from mvsa_splat.raster.project import project_gaussians, sh_colors, tile_ranges
 
 ALPHA_MIN = 1.0 / 255.0  # gsplat skips fainter contributions
 ALPHA_MAX = 0.999  # gsplat's clamp (its CUDA kernel; the brief's 0.99 is the Inria value)

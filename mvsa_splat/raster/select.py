@@ -8,7 +8,7 @@ from typing import Callable, Union
 
 import torch
 
-from mvsa_splat.raster_cpu import rasterization as cpu_rasterization
+from mvsa_splat.raster.tiles import rasterization as cpu_rasterization
 
 _LOG = logging.getLogger(__name__)
 
@@ -41,7 +41,7 @@ def gsplat_cuda_works(device_index: int = 0) -> bool:
 
 def get_rasterization(device: Union[str, torch.device]) -> Callable:
     """`gsplat.rasterization` on a CUDA device whose gsplat backend works, else
-    `mvsa_splat.raster_cpu.rasterization` (same signature; pass `packed=False` to get the same
+    `mvsa_splat.raster.tiles.rasterization` (same signature; pass `packed=False` to get the same
     `meta` layout from both)."""
     device = torch.device(device)
     if device.type == "cuda" and gsplat_cuda_works(device.index or 0):

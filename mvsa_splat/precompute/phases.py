@@ -11,9 +11,9 @@ import time
 import numpy as np
 import torch
 
-from mvsa_splat import precompute_io as pio
-from mvsa_splat.confidence import ConsistencyThresholds, consistency_confidence
-from mvsa_splat.precompute_model import FrameLoader, read_frame_image, scale_K, upsample_depth
+from mvsa_splat.precompute import maps_folder as pio
+from mvsa_splat.precompute.confidence import ConsistencyThresholds, consistency_confidence
+from mvsa_splat.precompute.estimator import FrameLoader, read_frame_image, scale_K, upsample_depth
 
 
 def progress_bar(enabled: bool):

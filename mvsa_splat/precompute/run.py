@@ -32,12 +32,12 @@ import torch
 import tyro
 
 from mvsa_splat import __version__
-from mvsa_splat import distributed as dist_utils
-from mvsa_splat import precompute_io as pio
-from mvsa_splat.confidence import ConsistencyThresholds
-from mvsa_splat.feature_cache import FeatureCache
-from mvsa_splat.precompute_model import MissingCheckpointError, frame_stem
-from mvsa_splat.precompute_phases import phase_depth, phase_confidence
+from mvsa_splat.precompute import distributed as dist_utils
+from mvsa_splat.precompute import maps_folder as pio
+from mvsa_splat.precompute.confidence import ConsistencyThresholds
+from mvsa_splat.precompute.feature_cache import FeatureCache
+from mvsa_splat.precompute.estimator import MissingCheckpointError, frame_stem
+from mvsa_splat.precompute.phases import phase_depth, phase_confidence
 
 PIPELINE_VERSION = "mvsa-precompute/1"
 SIZE_MULTIPLE = 32
@@ -229,7 +229,7 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
     """Run both phases (see the module docstring); ``model``/``model_info``: an already built
     estimator and the description of its weights instead of ``--checkpoint`` (benchmarks)."""
     from mvsa_splat.captures import load_capture
-    from mvsa_splat.precompute_model import build_estimator
+    from mvsa_splat.precompute.estimator import build_estimator
 
     if config.num_threads:
         torch.set_num_threads(config.num_threads)
@@ -430,7 +430,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from mvsa.model import MVSAInputError
     from mvsa.planesweep import PlaneSweepInputError
     from mvsa_splat.captures import CaptureError
-    from mvsa_splat.precompute_model import FrameImageError
+    from mvsa_splat.precompute.estimator import FrameImageError
 
     return (PrecomputeInputError, pio.IndexFileError, CheckpointError, SourceSelectionError,
             MVSAInputError, PlaneSweepInputError, CaptureError, FrameImageError)

@@ -21,8 +21,8 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
-from mvsa_splat.data import MVSADatamanagerConfig
-from mvsa_splat.model import MVSASplatfactoModelConfig
+from mvsa_splat.splat.datamanager import MVSADatamanagerConfig
+from mvsa_splat.splat.model import MVSASplatfactoModelConfig
 
 
 @dataclass

@@ -22,7 +22,8 @@ import numpy as np
 import open3d as o3d
 
 from mvsa.atomic_io import atomic_path, atomic_write_text
-from mvsa_splat.mesh_render import PinholeView, orbit_views, render_mesh
+from mvsa_splat.meshing.metrics import fscore_curve, raycasting_scene, visible_mask
+from mvsa_splat.meshing.render import PinholeView, orbit_views, render_mesh
 
 ERROR_CMAP = "viridis"
 ERROR_CLAMP_FACTOR = 2.0
@@ -71,8 +72,6 @@ def plot_fscore_curves(results: Sequence, threshold: float, path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from mvsa_splat.compare import fscore_curve
-
     thresholds = np.linspace(0.0, 4.0 * threshold, 161)[1:]
     figure = Figure(figsize=(6.0, 4.0), dpi=100)
     FigureCanvasAgg(figure)
@@ -107,12 +106,6 @@ def plot_colorbar(clamp: float, path: Path) -> None:
         figure.savefig(tmp, format="png")
 
 
-def _scene(mesh: o3d.geometry.TriangleMesh) -> o3d.t.geometry.RaycastingScene:
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
-    return scene
-
-
 def _distance_to(scene: o3d.t.geometry.RaycastingScene, points: np.ndarray) -> np.ndarray:
     return scene.compute_distance(o3d.core.Tensor(np.asarray(points, dtype=np.float32))).numpy()
 
@@ -127,8 +120,6 @@ def write_renders(
     cull_views: Sequence[PinholeView] | None = None,
 ) -> dict[str, str]:
     """Error-coloured renderings, one PNG per mesh; returns {label: path relative to report_dir}."""
-    from mvsa_splat.compare import visible_mask
-
     threshold = float(settings["threshold"])
     clamp = ERROR_CLAMP_FACTOR * threshold
     margin = settings.get("cull_margin") or threshold
@@ -139,7 +130,7 @@ def write_renders(
     views = orbit_views(
         ref_vertices.min(axis=0), ref_vertices.max(axis=0), num_views, size[0], size[1], up=np.array(settings["render_up"])
     )
-    ref_scene = _scene(reference)
+    ref_scene = raycasting_scene(reference)
 
     def shade_seen(points: np.ndarray, colours: np.ndarray) -> np.ndarray:
         if cull_views:
@@ -151,7 +142,7 @@ def write_renders(
     for r in results:
         vertices, triangles = np.asarray(r.mesh.vertices), np.asarray(r.mesh.triangles)
         mesh_colours = shade_seen(vertices, error_colors(_distance_to(ref_scene, vertices), clamp))
-        mesh_scene = _scene(r.mesh)
+        mesh_scene = raycasting_scene(r.mesh)
         mesh_views = [render_mesh(vertices, triangles, mesh_colours, v, cull_backfaces=True) for v in views]
 
         def ref_colour(points: np.ndarray) -> np.ndarray:
@@ -196,7 +187,7 @@ def write_report(report_dir: Path, results: Sequence, settings: dict, renders: d
     md = ["# Mesh comparison", "", *[f"- {line}" for line in setting_lines], ""]
     md += ["| mesh | " + " | ".join(METRIC_HEADERS.values()) + " |", "|---" * (len(METRIC_HEADERS) + 1) + "|"]
     md += [f"| {_md_cell(label)} | " + " | ".join(_fmt(m[k]) for k in METRIC_HEADERS) + " |" for label, m in rows]
-    md += ["", "Distances (accuracy, completion, chamfer) in capture units. Definitions: `mvsa_splat/compare.py`.", ""]
+    md += ["", "Distances (accuracy, completion, chamfer) in capture units. Definitions: `mvsa_splat/meshing/compare.py`.", ""]
     md += ["## F-score against threshold", "", "![F-score against threshold](fscore_vs_threshold.png)", ""]
     if renders:
         md += ["## Error renderings", "", pictures_note, "", "![colour bar](renders/colorbar.png)", ""]

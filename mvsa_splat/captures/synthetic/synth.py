@@ -31,10 +31,10 @@ import numpy as np
 
 from mvsa.geometry import look_at
 
-from .capture import Capture, CaptureError, Frame, intrinsics_matrix
-from .colmap_reader import write_colmap_capture
-from .ground_truth import atomic_save_npy, atomic_write_text, read_ground_truth, write_ground_truth_json
-from .nerfstudio_reader import write_nerfstudio_capture
+from ..capture import Capture, CaptureError, Frame, intrinsics_matrix
+from ..colmap_reader import write_colmap_capture
+from ..ground_truth import atomic_save_npy, atomic_write_text, read_ground_truth, write_ground_truth_json
+from ..nerfstudio_reader import write_nerfstudio_capture
 from .scenes import Scene, SceneMesh, build_scene
 from .textures import mip_pyramid, texture
 

@@ -1,0 +1,1 @@
+"""Synthetic captures with ground truth (`mvsa_splat synth`) and the Middlebury motorcycle."""

@@ -1,0 +1,1 @@
+"""A pure-PyTorch tile rasteriser with gsplat's `rasterization` signature (CPU training)."""

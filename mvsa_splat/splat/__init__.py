@@ -1,0 +1,1 @@
+"""`ns-train mvsa-splatfacto`: the nerfstudio method (configs, datamanager, model, losses)."""
