@@ -8,6 +8,7 @@ are imported only by the steps that need them).
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # subcommand -> (module, one-line description)
@@ -37,6 +38,10 @@ def main(argv: list[str] | None = None) -> None:
     if name not in SUBCOMMANDS:
         print(f"mvsa_splat: unknown subcommand {name!r}\n\n{_usage()}", file=sys.stderr)
         raise SystemExit(2)
+    # libgomp's worker threads spin while they wait; on a shared 2-core machine that made CPU
+    # training 20x slower (4.5 s vs 0.23 s per iteration). Set before the step imports torch, and
+    # inherited by the processes a step starts (the demo's ns-train runs).
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     module = importlib.import_module(SUBCOMMANDS[name][0])
     module.main(rest, prog=f"mvsa_splat {name}")
 

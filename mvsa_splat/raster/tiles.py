@@ -36,7 +36,7 @@ from torch import Tensor
 from mvsa_splat.raster.project import project_gaussians, sh_colors, tile_ranges
 
 ALPHA_MIN = 1.0 / 255.0  # gsplat skips fainter contributions
-ALPHA_MAX = 0.999  # gsplat's clamp (its CUDA kernel; the brief's 0.99 is the Inria value)
+ALPHA_MAX = 0.999  # gsplat's clamp (its CUDA kernel; the Inria rasteriser uses 0.99)
 T_MIN = 1e-4  # a pixel is finished once its transmittance would fall to this
 RENDER_MODES = ("RGB", "D", "ED", "RGB+D", "RGB+ED")
 
