@@ -305,7 +305,7 @@ def _parameters_on_meta() -> Iterator[None]:
 
 
 def _build(kind: str, resolution: tuple[int, int] | None, empty: bool) -> nn.Module:
-    from mvsa import build_model  # the model lives in mvsa.model; imported late on purpose
+    from mvsa.model import build_model  # late: loading a file must not need the network code
 
     kwargs = {} if resolution is None else {"resolution": tuple(resolution)}
     if not empty:
