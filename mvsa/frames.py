@@ -44,6 +44,7 @@ __all__ = [
     "SourceSelectionError",
     "DVMVSThresholds",
     "typical_baseline",
+    "translation_unit",
     "select_sources",
     "select_all_sources",
 ]
@@ -108,6 +109,13 @@ def typical_baseline(world_T_cams) -> float:
         nearest[start : start + block] = dist.min(axis=1)
     nearest = nearest[np.isfinite(nearest)]
     return float(np.median(nearest)) if len(nearest) else 0.0
+
+
+def translation_unit(world_T_cams, reference_baseline: float = 0.05) -> float:
+    """Pose units per scale-free unit: ``typical_baseline / reference_baseline`` (1 when the capture
+    has no baseline). The ``translation_scale`` of :func:`select_sources`; estimate it once per capture."""
+    baseline = typical_baseline(world_T_cams)
+    return baseline / reference_baseline if baseline > 0 else 1.0
 
 
 def _distances_from(poses: np.ndarray, index: int, translation_scale: float):
@@ -197,8 +205,8 @@ def select_sources(
             nearest-neighbour baseline is mapped to (the official thresholds were tuned on metric
             video where consecutive keyframes are ~5 cm apart).
         translation_scale: scale-free mode: use this many pose units per normalised unit instead
-            of estimating it from the poses (``typical_baseline / reference_baseline``); pass the
-            same value for every reference of a capture to save the estimate.
+            of estimating it from the poses (:func:`translation_unit`); pass the same value for
+            every reference of a capture to save the estimate.
         thresholds: the DVMVS constants.
 
     Returns:
@@ -227,8 +235,7 @@ def select_sources(
             raise SourceSelectionError(f"translation_scale must be > 0, got {translation_scale}")
         scale = float(translation_scale)
     else:
-        baseline = typical_baseline(poses)
-        scale = baseline / reference_baseline if baseline > 0 else 1.0
+        scale = translation_unit(poses, reference_baseline)
 
     keyframes = _official_keyframes(poses, ref_index, thresholds, scale)
     if mode == "official":
@@ -277,10 +284,7 @@ def select_all_sources(
 ) -> list[list[int]]:
     """:func:`select_sources` for every frame of a capture (the baseline is estimated once)."""
     poses = _as_poses(world_T_cams)
-    scale = None
-    if mode == "scale_free":
-        baseline = typical_baseline(poses)
-        scale = baseline / reference_baseline if baseline > 0 else 1.0
+    scale = translation_unit(poses, reference_baseline) if mode == "scale_free" else None
     return [
         select_sources(
             poses,

@@ -11,7 +11,7 @@ import torch
 
 from mvsa import geometry as g
 from mvsa.depth_range import depth_planes, heuristic_depth_range, refine_depth_range
-from mvsa.frames import SourceSelectionError, select_all_sources, select_sources, typical_baseline
+from mvsa.frames import SourceSelectionError, select_all_sources, select_sources, translation_unit, typical_baseline
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 HERO_A = SHARED / "parity" / "hero_A.npz"
@@ -380,8 +380,16 @@ def test_scale_free_selection_hand_computed_line():
     assert core <= set(chosen) and len(chosen) == 7
     assert set(chosen) - core <= {8, 32}
     assert typical_baseline(poses) == pytest.approx(0.03)
+    assert translation_unit(poses, 0.04) == pytest.approx(0.75)
     # the same capture in centimetres selects the same frames
     assert select_sources(line_poses(40, 3.0), 20, 7, reference_baseline=0.04) == chosen
+    # what precompute passes (the unit estimated once) is what select_sources estimates itself
+    assert select_sources(poses, 20, 7, reference_baseline=0.04, translation_scale=0.75) == chosen
+
+
+def test_translation_unit_without_a_baseline_is_one():
+    # every camera at the same place: no baseline to normalise by, pose units are kept
+    assert translation_unit(np.stack([np.eye(4)] * 3)) == 1.0
 
 
 def wobbly_orbit(n: int = 60, seed: int = 3) -> np.ndarray:

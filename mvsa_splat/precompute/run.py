@@ -310,10 +310,9 @@ def output_dir(config: PrecomputeConfig) -> Path:
 
 def select_all(poses: np.ndarray, selected: list[int], num_sources: int) -> dict[int, list[int]]:
     """Scale-free sources of every selected frame (the capture's baseline estimated once)."""
-    from mvsa.frames import select_sources, typical_baseline
+    from mvsa.frames import select_sources, translation_unit
 
-    baseline = typical_baseline(poses)
-    scale = baseline / 0.05 if baseline > 0 else 1.0  # the mapping select_sources itself uses
+    scale = translation_unit(poses)
     return {i: [int(s) for s in select_sources(poses, i, num_sources=num_sources, mode="scale_free",
                                                translation_scale=scale)] for i in selected}
 
