@@ -1,4 +1,5 @@
-"""The tile rasteriser against the dense every-Gaussian-every-pixel oracle, and known answers."""
+"""The tile rasteriser against gsplat's own autograd rasteriser (independent), the dense
+every-Gaussian-every-pixel oracle (shares our projection), and known answers."""
 
 from __future__ import annotations
 
@@ -295,3 +296,132 @@ def test_tiles_that_saturate_in_the_first_chunk_end_cleanly():
     assert torch.isfinite(out).all() and float(alpha[0, H // 2, W // 2, 0]) > 0.98
     out.sum().backward()
     assert colors.grad is not None and float(colors.grad[40:].abs().sum()) == 0.0  # stopped long before these
+
+
+# ----------------------------------------------------------------------------- gsplat's own autograd rasteriser
+# The independent oracle: gsplat 1.4's `gsplat.rendering._rasterization` (projection by
+# `_torch_impl._fully_fused_projection`, compositing by `_torch_impl._rasterize_to_pixels` and
+# `accumulate`), nothing of ours. Four pieces inside it are CUDA only and are swapped for CPU ones:
+# - `isect_tiles` / `isect_offset_encode` (CUDA wrappers) -> gsplat's torch `_isect_tiles` / `_isect_offset_encode`;
+# - `rasterize_to_indices_in_range`, the CUDA kernel `_rasterize_to_pixels` asks which Gaussians reach
+#   which pixel (1/255 skip, 1e-4 stop) -> `_indices_in_range_cpu`, a transcription of
+#   gsplat/cuda/csrc/rasterize_to_indices_in_range.cu with the tile's pixels as its threads;
+# - nerfacc's `pack_info` and packed `exclusive_prod` (both refuse CPU tensors) -> the same sums on the CPU.
+
+
+def _indices_in_range_cpu(range_start, range_end, transmittances, means2d, conics, opacities,
+                          image_width, image_height, tile_size, isect_offsets, flatten_ids):
+    """(gaussian ids, pixel ids, camera ids) [M] the kernel emits, grouped by pixel (camera-major)
+    and front to back within a pixel, as its chunk_starts / chunk_cnts lay them out."""
+    C, N = means2d.shape[:2]
+    tile_height, tile_width = isect_offsets.shape[1:]
+    block = tile_size * tile_size
+    offsets = torch.cat([isect_offsets.flatten().long(), torch.tensor([len(flatten_ids)])])
+    flat_xy, flat_conic, flat_opacity = means2d.reshape(-1, 2), conics.reshape(-1, 3), opacities.reshape(-1)
+    gauss, pixel = [], []
+    for cam in range(C):
+        for tile in range(tile_height * tile_width):
+            start, end = (int(o) for o in offsets[cam * tile_height * tile_width + tile:][:2])
+            ty, tx = divmod(tile, tile_width)
+            i, j = torch.meshgrid(torch.arange(tile_size) + ty * tile_size, torch.arange(tile_size) + tx * tile_size, indexing="ij")
+            inside = (i < image_height) & (j < image_width)
+            i, j = i[inside], j[inside]  # [P] the threads that draw a pixel
+            px, py = j.to(means2d.dtype) + 0.5, i.to(means2d.dtype) + 0.5
+            pix_id = i * image_width + j
+            trans = transmittances[cam].reshape(-1)[pix_id].clone()  # [P]
+            done = torch.zeros_like(pix_id, dtype=torch.bool)
+            for idx in range(start + block * range_start, min(end, start + block * range_end)):
+                g = int(flatten_ids[idx])  # in [C * N]
+                conic, opac = flat_conic[g], flat_opacity[g]
+                dx, dy = flat_xy[g, 0] - px, flat_xy[g, 1] - py
+                sigma = 0.5 * (conic[0] * dx * dx + conic[2] * dy * dy) + conic[1] * dx * dy
+                alpha = torch.clamp_max(opac * torch.exp(-sigma), 0.999)
+                live = ~done & (sigma >= 0) & (alpha >= 1.0 / 255.0)
+                next_trans = trans * (1.0 - alpha)
+                done = done | (live & (next_trans <= 1e-4))  # the pixel is done, exclusive
+                emit = live & ~done
+                gauss.append(torch.full((int(emit.sum()),), g % N))
+                pixel.append(pix_id[emit] + cam * image_height * image_width)
+                trans = torch.where(emit, next_trans, trans)
+    gauss, pixel = torch.cat(gauss), torch.cat(pixel)
+    order = torch.argsort(pixel, stable=True)  # stable: the front-to-back order within a pixel stays
+    gauss, pixel = gauss[order], pixel[order]
+    return gauss, pixel % (image_width * image_height), pixel // (image_width * image_height)
+
+
+def _pack_info_cpu(ray_indices, n_rays=None):
+    """nerfacc.pack_info's CUDA branch, on the CPU: (start, count) [R, 2] of each ray's chunk."""
+    n_rays = int(ray_indices.max()) + 1 if n_rays is None else n_rays
+    counts = torch.zeros(n_rays, dtype=ray_indices.dtype).index_add_(0, ray_indices, torch.ones_like(ray_indices))
+    return torch.stack([counts.cumsum(0) - counts, counts], dim=-1)
+
+
+def _exclusive_prod_cpu(inputs, packed_info):
+    """nerfacc.exclusive_prod over packed rays: torch.cumprod along a ones-padded [R, K + 1] table."""
+    starts, counts = packed_info.unbind(-1)
+    ray = torch.repeat_interleave(torch.arange(len(counts)), counts)  # [M]
+    slot = torch.arange(len(inputs)) - starts[ray]  # [M] position within its ray
+    table = inputs.new_ones(len(counts), int(counts.max()) + 1).index_put((ray, slot + 1), inputs)
+    return torch.cumprod(table, dim=-1)[ray, slot]
+
+
+@pytest.fixture
+def gsplat_torch_rasterization(monkeypatch):
+    """gsplat.rendering._rasterization, runnable on the CPU (see above), and counts of the swapped calls."""
+    import gsplat.cuda._wrapper
+    import gsplat.rendering
+    import nerfacc.volrend
+    from gsplat.cuda._torch_impl import _isect_offset_encode, _isect_tiles
+
+    calls = {"indices": 0, "exclusive_prod": 0}
+
+    def isect_tiles(means2d, radii, depths, tile_size, tile_width, tile_height, sort=True, packed=False, **_):
+        assert not packed, "the oracle runs unpacked"
+        return _isect_tiles(means2d, radii, depths, tile_size, tile_width, tile_height, sort=sort)
+
+    def indices(*args):
+        calls["indices"] += 1
+        return _indices_in_range_cpu(*args)
+
+    def exclusive_prod(inputs, packed_info=None):
+        calls["exclusive_prod"] += 1
+        return _exclusive_prod_cpu(inputs, packed_info)
+
+    monkeypatch.setattr(gsplat.rendering, "isect_tiles", isect_tiles)
+    monkeypatch.setattr(gsplat.rendering, "isect_offset_encode", _isect_offset_encode)
+    monkeypatch.setattr(gsplat.cuda._wrapper, "rasterize_to_indices_in_range", indices)
+    monkeypatch.setattr(nerfacc.volrend, "pack_info", _pack_info_cpu)
+    monkeypatch.setattr(nerfacc.volrend, "exclusive_prod", exclusive_prod)
+    return gsplat.rendering._rasterization, calls
+
+
+@pytest.mark.parametrize("mode", ["classic", "antialiased"])
+def test_matches_gsplat_torch_reference_in_colour_depth_alpha_and_gradients(mode, gsplat_torch_rasterization):
+    """Against gsplat's autograd rasteriser on _scene's 300 Gaussians in a 40x32 view (partial tiles,
+    culled, large and opaque ones), RGB+ED over a background. Both in float64, so only the order of
+    additions differs (1e-15 measured forward, 1e-12 on gradients of order 100); 1e-9 is far below what
+    any rule difference gives (a 1/255 skip, 0.999 clamp or 1e-4 stop changed moves some pixel by > 1e-4)."""
+    reference, calls = gsplat_torch_rasterization
+    w, h = 40, 32
+    params = _scene(6)
+    for p in params:
+        p.requires_grad_(True)
+    view, K = _camera(torch.float64)
+    kw = dict(render_mode="RGB+ED", rasterize_mode=mode, backgrounds=torch.tensor([[0.1, 0.6, 0.3]], dtype=torch.float64))
+    c1, a1, _ = rasterization(*params, view, K, w, h, **kw)
+    c2, a2, _ = reference(*params, view, K, w, h, **kw)
+    assert calls["indices"] >= 1 and calls["exclusive_prod"] >= 1  # the swapped kernels did run
+    assert c1.shape == c2.shape == (1, h, w, 4) and a2.shape == (1, h, w, 1)
+    assert 0.2 < a2.mean() < 0.99 and (a2 > 0.9998).any()  # a real scene, with pixels that reach the stop
+    torch.testing.assert_close(c1[..., :3], c2[..., :3], rtol=0, atol=1e-9)  # colour
+    torch.testing.assert_close(a1, a2, rtol=0, atol=1e-9)
+    covered = a2[..., 0] > 1e-3  # expected depth = accumulated depth / alpha: ill-conditioned where alpha ~ 0
+    torch.testing.assert_close(c1[..., 3][covered], c2[..., 3][covered], rtol=1e-9, atol=1e-9)
+    g = torch.Generator().manual_seed(8)
+    w_c, w_a = torch.randn(c1.shape, generator=g, dtype=c1.dtype), torch.randn(a1.shape, generator=g, dtype=c1.dtype)
+    w_c[..., 3] *= covered
+    grads1 = torch.autograd.grad((c1 * w_c).sum() + (a1 * w_a).sum(), params)
+    grads2 = torch.autograd.grad((c2 * w_c).sum() + (a2 * w_a).sum(), params)
+    for name, g1, g2 in zip(["means", "quats", "scales", "opacities", "colors"], grads1, grads2):
+        assert g2.abs().max() > 1e-2, name  # the loss does depend on it
+        torch.testing.assert_close(g1, g2, rtol=1e-9, atol=1e-9, msg=lambda m: f"{name}: {m}")
