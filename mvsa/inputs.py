@@ -44,12 +44,112 @@ class MVSAInputs:
         return self.src_world_T_cam.shape[1]
 
 
-def _to_tensor(x, name: str) -> torch.Tensor:
+def _to_tensor(x, name: str, error: type[Exception] = MVSAInputError) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
         return x
     if isinstance(x, np.ndarray):
-        return torch.from_numpy(np.ascontiguousarray(x))
-    raise MVSAInputError(f"{name}: expected a torch.Tensor or numpy array, got {type(x).__name__}")
+        # np.asarray(PIL image) is read-only and OpenCV's img[..., ::-1] has negative strides:
+        # torch.from_numpy takes neither as is
+        x = np.ascontiguousarray(x)
+        return torch.from_numpy(x if x.flags.writeable else x.copy())
+    raise error(f"{name}: expected a torch.Tensor or numpy array, got {type(x).__name__}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Image layouts: channels-first as the network takes them, channels-last as imageio, PIL
+# (np.asarray(img)) and OpenCV (after BGR -> RGB) give them
+# ---------------------------------------------------------------------------------------------
+
+_TO_RGB = "convert it to RGB first (PIL: img.convert('RGB'); NumPy: "
+
+
+def _layouts(lead: tuple[str, ...]) -> tuple[str, str]:
+    """The channels-first and channels-last layout names with the leading axes ``lead``."""
+    axes = "".join(f"{axis}, " for axis in lead)
+    return f"[{axes}3, H, W]", f"[{axes}H, W, 3]"
+
+
+def _ambiguity_error(shape: tuple[int, ...], name: str, lead: tuple[str, ...], error: type[Exception]) -> Exception:
+    first, last = _layouts(lead)
+    h_first, w_first = shape[-2:]
+    h_last, w_last = shape[-3:-1]
+    hint = (
+        "with the middle axis also 3 no layout tells them apart (and 3 pixels are too few to match); resize it"
+        if shape[-2] == 3
+        else f"if it is channels-last, pass np.moveaxis(x, -1, -3) (or x.movedim(-1, -3)), shape "
+        f"{(*shape[:-3], 3, h_last, w_last)}; if it is channels-first, pass np.moveaxis(x, -3, -1), "
+        f"shape {(*shape[:-3], h_first, w_first, 3)}"
+    )
+    return error(
+        f"{name} {shape} is ambiguous: it could be channels-first {first} with H={h_first}, W={w_first} "
+        f"or channels-last {last} with H={h_last}, W={w_last}; {hint}"
+    )
+
+
+def _channels_first(x: torch.Tensor, name: str, lead: tuple[str, ...], error: type[Exception]) -> torch.Tensor:
+    """One image array [*lead, 3, H, W] or [*lead, H, W, 3] -> contiguous [*lead, 3, H, W].
+
+    The layout is read from the shape: the channel axis is the one of size 3 (-3 or -1).
+    """
+    first, last = _layouts(lead)
+    shape = tuple(x.shape)
+    if x.dim() == len(lead) + 2 and lead and 3 in (shape[-1], shape[-3]):
+        one = "one source per reference: x[:, None]" if len(lead) == 2 else "a single source: x[None]"
+        raise error(f"{name} {shape} has no {lead[-1]} axis: it must be {first} or {last} ({one})")
+    if x.dim() == len(lead) + 2:
+        raise error(f"{name} {shape} looks like grayscale (no channel axis): it must be RGB {first} "
+                    f"or {last}; {_TO_RGB}np.repeat(x[..., None], 3, axis=-1))")
+    if x.dim() != len(lead) + 3:
+        raise error(f"{name} must be RGB {first} or {last}, got shape {shape}")
+    is_first, is_last = shape[-3] == 3, shape[-1] == 3
+    if is_first and is_last:
+        raise _ambiguity_error(shape, name, lead, error)
+    if is_first:
+        return x.contiguous()
+    if is_last:
+        # contiguous: the same tensor as the caller's channels-first copy (not a channels_last view,
+        # on which interpolation may pick other kernels)
+        return x.movedim(-1, -3).contiguous()
+    for channels, layout in ((shape[-1], last), (shape[-3], first)):
+        if channels == 4:
+            raise error(f"{name} {shape} looks like RGBA {layout.replace('3', '4')}: it must be RGB; "
+                        f"{_TO_RGB}x[..., :3])")
+        if channels == 1:
+            raise error(f"{name} {shape} looks like grayscale {layout.replace('3', '1')}: it must be RGB; "
+                        f"{_TO_RGB}np.repeat(x, 3, axis=-1))")
+    raise error(f"{name} must be RGB {first} or {last}, got shape {shape}")
+
+
+def images_channels_first(
+    ref_image, src_images, error: type[Exception] = MVSAInputError
+) -> tuple[torch.Tensor, torch.Tensor, bool]:
+    """``predict``'s images in any accepted layout -> (ref [B, 3, H, W], src [B, M, 3, H, W], unbatched).
+
+    Accepted (NumPy or torch, each array's layout read from its own shape): reference [3, H, W] /
+    [H, W, 3], sources [M, 3, H, W] / [M, H, W, 3]; or batched [B, 3, H, W] / [B, H, W, 3] and
+    [B, M, 3, H, W] / [B, M, H, W, 3]. ``error`` is the exception class raised on bad input.
+    """
+    ref = _to_tensor(ref_image, "ref_image", error)
+    src = _to_tensor(src_images, "src_images", error)
+    if ref.dim() > 4:
+        raise error(f"ref_image must be RGB [3, H, W] / [H, W, 3] or batched [B, 3, H, W] / [B, H, W, 3], "
+                    f"got shape {tuple(ref.shape)}")
+    unbatched = ref.dim() <= 3
+    ref = _channels_first(ref, "ref_image", () if unbatched else ("B",), error)
+    src = _channels_first(src, "src_images", ("M",) if unbatched else ("B", "M"), error)
+    if unbatched:
+        ref, src = ref[None], src[None]
+    batch, num_src = src.shape[:2]
+    if num_src < 1:
+        raise error("src_images: at least one source view is needed")
+    if ref.shape[0] != batch:
+        raise error(f"src_images has {batch} batch entries but ref_image has {ref.shape[0]}")
+    if src.shape[-2:] != ref.shape[-2:]:
+        raise error(
+            f"src_images of {src.shape[-2]}x{src.shape[-1]} do not match the reference size "
+            f"{ref.shape[-2]}x{ref.shape[-1]}: resize them and scale src_K accordingly"
+        )
+    return ref, src, unbatched
 
 
 def _as_4x4(K: torch.Tensor) -> torch.Tensor:

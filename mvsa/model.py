@@ -45,6 +45,7 @@ from mvsa.inputs import (  # noqa: F401  (re-exported)
     _to_tensor,
     _warn_if_slow_cpu_bf16,
     cpu_has_native_bf16,
+    images_channels_first,
 )
 
 # ---------------------------------------------------------------------------------------------
@@ -379,9 +380,13 @@ class MVSA(nn.Module):
         """Depth of each reference frame from its posed source views.
 
         Args:
-            ref_image: [B, 3, h, w] (or [3, h, w]) uint8 or float in [0, 1]; any size, resized
-                (bilinear) to ``model.resolution``; outputs come back at (h, w).
-            src_images: [B, M, 3, h, w] (or [M, 3, h, w]), same size as the reference.
+            ref_image: [B, 3, h, w] (or [3, h, w]), or channels-last [B, h, w, 3] (or [h, w, 3])
+                as imageio / PIL / OpenCV (after BGR -> RGB) give them; NumPy or torch, uint8 or
+                float in [0, 1]; any size, resized (bilinear) to ``model.resolution``; outputs
+                come back at (h, w). A shape whose layout is ambiguous (axes -3 and -1 both of
+                size 3) is refused.
+            src_images: [B, M, 3, h, w] (or [M, 3, h, w]), or channels-last [B, M, h, w, 3]
+                (or [M, h, w, 3]); same size as the reference.
             K: [B, 3, 3] / [3, 3] (or 4x4) at (h, w), pixel centres at +0.5.
             ref_world_T_cam / src_world_T_cam: [B, 4, 4] / [B, M, 4, 4] OpenCV camera-to-world.
             depth_range: None for the pose heuristic, or (min, max) (floats or [B] tensors)
@@ -396,20 +401,15 @@ class MVSA(nn.Module):
             return_intermediates: keep every pass's features and all heads in ``outputs``
                 (otherwise intermediate passes carry only the full-resolution depth).
         """
-        unbatched = False
-        ref_image = _to_tensor(ref_image, "ref_image")
-        src_images = _to_tensor(src_images, "src_images")
+        ref_image, src_images, unbatched = images_channels_first(ref_image, src_images)  # [B, 3, h, w], [B, M, 3, h, w]
         K = _to_tensor(K, "K")
         ref_world_T_cam = _to_tensor(ref_world_T_cam, "ref_world_T_cam")
         src_world_T_cam = _to_tensor(src_world_T_cam, "src_world_T_cam")
-        if ref_image.dim() == 3:
-            unbatched = True
-            ref_image, src_images = ref_image[None], src_images[None]
+        src_K = None if src_K is None else _to_tensor(src_K, "src_K")
+        if unbatched:
             K, ref_world_T_cam, src_world_T_cam = K[None], ref_world_T_cam[None], src_world_T_cam[None]
-            src_K = None if src_K is None else _to_tensor(src_K, "src_K")[None]
-        elif src_K is not None:
-            src_K = _to_tensor(src_K, "src_K")
-        self._check_predict_shapes(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K)
+            src_K = None if src_K is None else src_K[None]
+        self._check_predict_shapes(src_images, K, ref_world_T_cam, src_world_T_cam, src_K)
         if precision not in ("fp32", "bf16"):
             raise MVSAInputError(f"precision must be 'fp32' or 'bf16', got {precision!r}")
         if precision == "bf16" and self.device.type == "cpu":
@@ -475,19 +475,9 @@ class MVSA(nn.Module):
         return F.interpolate(x, size=hw, mode="bilinear", align_corners=False)
 
     @staticmethod
-    def _check_predict_shapes(ref_image, src_images, K, ref_pose, src_pose, src_K) -> None:
-        if ref_image.dim() != 4 or src_images.dim() != 5:
-            raise MVSAInputError(
-                f"ref_image must be [B, 3, H, W] and src_images [B, M, 3, H, W]; got {tuple(ref_image.shape)} "
-                f"and {tuple(src_images.shape)}"
-            )
-        if ref_image.shape[-3] != 3:
-            raise MVSAInputError(f"images must be RGB [B, 3, H, W], got {tuple(ref_image.shape)}")
+    def _check_predict_shapes(src_images, K, ref_pose, src_pose, src_K) -> None:
+        """Camera shapes against the sources [B, M, 3, h, w] (images checked by images_channels_first)."""
         B, M = src_images.shape[:2]
-        if M < 1:
-            raise MVSAInputError("MVSA needs at least one source view")
-        if ref_image.shape[0] != B or src_images.shape[-3:] != ref_image.shape[-3:]:
-            raise MVSAInputError(f"source images {tuple(src_images.shape)} do not match the reference {tuple(ref_image.shape)}")
         if K.shape[0] != B or K.shape[-2:] not in ((3, 3), (4, 4)):
             raise MVSAInputError(f"K must be [B, 3, 3] with B = {B}, got {tuple(K.shape)}")
         if tuple(ref_pose.shape) != (B, 4, 4) or tuple(src_pose.shape) != (B, M, 4, 4):
@@ -548,10 +538,6 @@ def build_model(
         model.reset_buffers()
         return model.eval()
     raise ValueError(f"init must be 'random', 'empty' or 'meta', got {init!r}")
-
-
-def num_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
 
 
 __all__ = [

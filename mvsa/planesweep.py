@@ -29,15 +29,17 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from mvsa.config import MVSAInputError
 from mvsa.depth_range import depth_planes, heuristic_depth_range, refine_depth_range
 from mvsa.geometry import pixel_grid, resize_intrinsics
+from mvsa.inputs import images_channels_first
 from mvsa.prediction import MVSAPrediction
 
 __all__ = ["PlaneSweepConfig", "PlaneSweep", "PlaneSweepInputError"]
 
 
-class PlaneSweepInputError(ValueError):
-    """Inputs of the wrong shape, type or value."""
+class PlaneSweepInputError(MVSAInputError):
+    """Inputs of the wrong shape, type or value (an MVSAInputError: one ``except`` for both models)."""
 
 
 @dataclass
@@ -115,27 +117,9 @@ class PlaneSweep:
 
     @staticmethod
     def _batch_inputs(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K):
-        ref_image, src_images = torch.as_tensor(ref_image), torch.as_tensor(src_images)
-        if ref_image.dim() == 3:
-            ref_image = ref_image.unsqueeze(0)
-            src_images = src_images.unsqueeze(0) if src_images.dim() == 4 else src_images
-        if ref_image.dim() != 4 or ref_image.shape[1] != 3:
-            raise PlaneSweepInputError(
-                f"ref_image must be [B, 3, H, W] or [3, H, W], got {list(ref_image.shape)}"
-            )
+        # [B, 3, H, W], [B, M, 3, H, W] from either layout, as MVSA.predict takes them
+        ref_image, src_images, unbatched = images_channels_first(ref_image, src_images, PlaneSweepInputError)
         batch, _, height, width = ref_image.shape
-        if src_images.dim() == 4 and batch == 1:
-            src_images = src_images.unsqueeze(0)
-        if (
-            src_images.dim() != 5
-            or src_images.shape[0] != batch
-            or src_images.shape[2] != 3
-            or src_images.shape[1] < 1
-        ):
-            raise PlaneSweepInputError(
-                f"src_images must be [B, M, 3, H, W] (or [M, 3, H, W]) with M >= 1 and B = {batch}, "
-                f"got {list(src_images.shape)}"
-            )
         num_src = src_images.shape[1]
 
         def batched(x: torch.Tensor, shape: tuple[int, ...], name: str) -> torch.Tensor:
@@ -161,7 +145,7 @@ class PlaneSweep:
         src_K = batched(src_K, (batch, num_src, 3, 3), "src_K")
         ref_pose = batched(ref_world_T_cam, (batch, 4, 4), "ref_world_T_cam")
         src_pose = batched(src_world_T_cam, (batch, num_src, 4, 4), "src_world_T_cam")
-        return ref_image, src_images, K, src_K, ref_pose, src_pose, (height, width)
+        return ref_image, src_images, K, src_K, ref_pose, src_pose, (height, width), unbatched
 
     # ------------------------------------------------------------------ one pass
 
@@ -255,8 +239,10 @@ class PlaneSweep:
         """Depth of each reference image from its source views (same contract as ``MVSA.predict``).
 
         Args:
-            ref_image: [B, 3, H, W] or [3, H, W], uint8 or float in [0, 1].
-            src_images: [B, M, 3, H, W] or [M, 3, H, W], same size as the reference.
+            ref_image: [B, 3, H, W] or [3, H, W], or channels-last [B, H, W, 3] or [H, W, 3]
+                (imageio / PIL / OpenCV after BGR -> RGB); NumPy or torch, uint8 or float in [0, 1].
+            src_images: [B, M, 3, H, W] or [M, 3, H, W], or channels-last [B, M, H, W, 3] or
+                [M, H, W, 3]; same size as the reference.
             K: [B, 3, 3] or [3, 3] reference intrinsics at (H, W), +0.5 pixel centres.
             ref_world_T_cam: [B, 4, 4] or [4, 4] camera-to-world, OpenCV frame.
             src_world_T_cam: [B, M, 4, 4] or [M, 4, 4].
@@ -272,15 +258,9 @@ class PlaneSweep:
             aggregated NCC of the chosen plane, in [-1, 1]) and ``depth_planes_bd``.
         """
         cfg = self.config
-        unbatched = torch.as_tensor(ref_image).dim() == 3
-        ref_image, src_images, K, src_K, ref_pose, src_pose, (H, W) = self._batch_inputs(
+        ref_image, src_images, K, src_K, ref_pose, src_pose, (H, W), unbatched = self._batch_inputs(
             ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K
         )
-        if src_images.shape[-2:] != (H, W):
-            raise PlaneSweepInputError(
-                f"source images must have the reference size {H}x{W}, got "
-                f"{list(src_images.shape[-2:])} (resize them and scale src_K accordingly)"
-            )
         if num_refinements < 0:
             raise PlaneSweepInputError(f"num_refinements must be >= 0, got {num_refinements}")
         batch, num_src = src_images.shape[:2]

@@ -207,3 +207,53 @@ def test_bad_inputs_get_clear_errors(tiny, mutate, message):
     args = {"ref_image": ref, "src_images": src, "K": K, "ref_world_T_cam": ref_pose, "src_world_T_cam": src_pose}
     with pytest.raises(MVSAInputError, match=message):
         tiny.predict(**mutate(args))
+
+
+def test_channels_last_images_as_imageio_pil_and_opencv_give_them(tiny):
+    from PIL import Image
+
+    ref, src, K, ref_pose, src_pose = scene(10)  # [3, H, W], [M, 3, H, W] uint8
+    channels_first = tiny.predict(ref, src, K, ref_pose, src_pose, num_refinements=0)
+    ref_hw3 = ref.permute(1, 2, 0).numpy().copy()  # [H, W, 3] as imageio.imread gives it
+    src_mhw3 = src.permute(0, 2, 3, 1).numpy().copy()  # [M, H, W, 3]
+    # exact: the conversion gives the same contiguous channels-first tensor, so the same forward
+    inputs = {
+        "imageio": (ref_hw3, src_mhw3),
+        "PIL": (np.asarray(Image.fromarray(ref_hw3)), np.stack([np.asarray(Image.fromarray(s)) for s in src_mhw3])),
+        "OpenCV": (np.ascontiguousarray(ref_hw3[..., ::-1])[..., ::-1], src_mhw3),  # BGR image, then [..., ::-1]
+        "mixed": (ref_hw3, src),
+    }
+    assert not inputs["PIL"][0].flags.writeable and inputs["OpenCV"][0].strides[-1] < 0
+    for source, (ref_in, src_in) in inputs.items():
+        pred = tiny.predict(ref_in, src_in, K, ref_pose, src_pose, num_refinements=0)
+        torch.testing.assert_close(pred.depth, channels_first.depth, rtol=0, atol=0, msg=source)
+    # batched float torch channels-last [B, H, W, 3] / [B, M, H, W, 3]
+    batched = tiny.predict(torch.from_numpy(ref_hw3)[None].float() / 255, torch.from_numpy(src_mhw3)[None].float() / 255,
+                           K[None], ref_pose[None], src_pose[None], num_refinements=0)
+    expected = tiny.predict(ref[None].float() / 255, src[None].float() / 255, K[None], ref_pose[None], src_pose[None],
+                            num_refinements=0)
+    assert tuple(batched.depth.shape) == (1, H, W)
+    torch.testing.assert_close(batched.depth, expected.depth, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    "ref_shape, src_shape, message",
+    [
+        ((3, 8, 3), (2, 3, 8, 3), r"ref_image \(3, 8, 3\) is ambiguous.*\[3, H, W\] with H=8, W=3.*\[H, W, 3\] with H=3, W=8"
+                                  r".*np\.moveaxis"),
+        ((8, 3, 3), (2, 3, 8, 3), r"src_images \(2, 3, 8, 3\) is ambiguous.*\[M, 3, H, W\].*\[M, H, W, 3\]"),
+        ((1, 3, 8, 3), (1, 2, 8, 3, 3), r"ref_image \(1, 3, 8, 3\) is ambiguous.*\[B, 3, H, W\].*\[B, H, W, 3\]"),
+        ((3, 3, 3), (2, 3, 3, 3), r"ambiguous.*resize it"),
+        ((H, W), (2, H, W), r"grayscale.*convert it to RGB"),
+        ((H, W, 1), (2, H, W, 1), r"grayscale \[H, W, 1\].*convert it to RGB"),
+        ((H, W, 4), (2, H, W, 4), r"ref_image \(64, 96, 4\) looks like RGBA \[H, W, 4\].*convert it to RGB"),
+        ((H, W, 3), (2, H, W, 4), r"src_images .* looks like RGBA \[M, H, W, 4\]"),
+        ((H, W, 3), (H, W, 3), r"src_images .* has no M axis.*x\[None\]"),
+    ],
+)
+def test_ambiguous_and_non_rgb_layouts_are_refused(tiny, ref_shape, src_shape, message):
+    _, _, K, ref_pose, src_pose = scene(11, num_src=2)
+    if len(ref_shape) == 4:
+        K, ref_pose, src_pose = K[None], ref_pose[None], src_pose[None]
+    with pytest.raises(MVSAInputError, match=message):
+        tiny.predict(np.zeros(ref_shape, np.uint8), np.zeros(src_shape, np.uint8), K, ref_pose, src_pose)

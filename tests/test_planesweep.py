@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from mvsa.config import MVSAInputError
 from mvsa.metrics import abs_rel, inlier_ratio
 from mvsa.planesweep import PlaneSweep, PlaneSweepConfig, PlaneSweepInputError
 from mvsa.prediction import MVSAPrediction
@@ -93,13 +94,19 @@ def test_metric_scale_follows_the_poses(scene, prediction):
     assert float(ratio.median()) == pytest.approx(factor, rel=0.01)
 
 
-def test_given_range_batching_and_dtypes(scene):
-    # a small, fast setup: the fixture at a quarter of the resolution, two sources, one pass
+@pytest.fixture(scope="module")
+def small(scene):
+    """A fast setup: the fixture at a quarter of the resolution, two sources (uint8, channels-first)."""
     ref_u8 = F.interpolate(scene["ref"][None].float(), size=(120, 160), mode="area").round().to(torch.uint8)[0]
     src_u8 = F.interpolate(scene["src"][:2].float(), size=(120, 160), mode="area").round().to(torch.uint8)
-    ref, src = ref_u8[None].float() / 255, src_u8.float() / 255
     K = scene["K"].clone()
     K[:2] *= 0.25
+    return ref_u8, src_u8, K
+
+
+def test_given_range_batching_and_dtypes(scene, small):
+    ref_u8, src_u8, K = small
+    ref, src = ref_u8[None].float() / 255, src_u8.float() / 255
     sweep = PlaneSweep(PlaneSweepConfig(num_planes=32))
     given = sweep.predict(ref, src[None], K[None], scene["ref_pose"][None], scene["src_pose"][None, :2],
                           depth_range=(2.0, 4.0), num_refinements=0)
@@ -140,3 +147,36 @@ def test_bad_inputs_get_clear_errors(scene):
         sweep.predict(ref, src, K, ref_pose, ref_pose.expand(2, 4, 4))
     with pytest.raises(PlaneSweepInputError, match="odd"):
         PlaneSweep(PlaneSweepConfig(patch_size=4))
+
+
+def test_channels_last_images_give_the_same_depth(scene, small):
+    from PIL import Image
+
+    ref_u8, src_u8, K = small  # [3, h, w], [M, 3, h, w]
+    poses = (scene["ref_pose"], scene["src_pose"][:2])
+    sweep = PlaneSweep(PlaneSweepConfig(num_planes=32))
+    channels_first = sweep.predict(ref_u8, src_u8, K, *poses, depth_range=(2.0, 4.0), num_refinements=0)
+    ref_hw3 = ref_u8.permute(1, 2, 0).numpy().copy()  # [h, w, 3] as imageio.imread gives it
+    src_mhw3 = src_u8.permute(0, 2, 3, 1).numpy().copy()  # [M, h, w, 3]
+    pil_ref = np.asarray(Image.fromarray(ref_hw3))  # read-only
+    pil_src = np.stack([np.asarray(Image.fromarray(s)) for s in src_mhw3])
+    for ref_in, src_in in ((ref_hw3, src_mhw3), (pil_ref, pil_src)):
+        pred = sweep.predict(ref_in, src_in, K, *poses, depth_range=(2.0, 4.0), num_refinements=0)
+        # exact: the conversion gives the same contiguous channels-first tensors
+        torch.testing.assert_close(pred.depth, channels_first.depth, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize(
+    "ref_shape, src_shape, message",
+    [
+        ((3, 8, 3), (2, 3, 8, 3), r"ref_image \(3, 8, 3\) is ambiguous.*\[3, H, W\].*\[H, W, 3\].*np\.moveaxis"),
+        ((8, 3, 3), (2, 3, 8, 3), r"src_images \(2, 3, 8, 3\) is ambiguous.*\[M, 3, H, W\].*\[M, H, W, 3\]"),
+        ((120, 160), (2, 120, 160), r"grayscale.*convert it to RGB"),
+        ((120, 160, 4), (2, 120, 160, 4), r"looks like RGBA \[H, W, 4\].*convert it to RGB"),
+    ],
+)
+def test_ambiguous_and_non_rgb_layouts_are_refused(scene, ref_shape, src_shape, message):
+    with pytest.raises(MVSAInputError, match=message) as raised:
+        PlaneSweep().predict(np.zeros(ref_shape, np.uint8), np.zeros(src_shape, np.uint8), scene["K"],
+                             scene["ref_pose"], scene["src_pose"][:2])
+    assert isinstance(raised.value, PlaneSweepInputError)
