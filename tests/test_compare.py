@@ -183,22 +183,34 @@ def test_visible_mask_frustum_and_occlusion():
     assert metrics.visible_mask(points, [view, wide], scene, margin=0.01).all()
 
 
-def test_culling_ignores_what_no_camera_saw(tmp_path, monkeypatch):
+def _one_camera_capture(root: Path, K: np.ndarray, world_T_cam: np.ndarray, width: int, height: int) -> Path:
+    """A nerfstudio capture (transforms.json + one PNG of the camera's size) of a single camera."""
+    import cv2
+
+    from mvsa_splat.captures import Capture, Frame, write_nerfstudio_capture
+
+    image = root / "images" / "frame_00000.png"
+    image.parent.mkdir(parents=True)
+    cv2.imwrite(str(image), np.full((height, width, 3), 128, dtype=np.uint8))
+    write_nerfstudio_capture(Capture(frames=[Frame(image_path=image, K=K, width=width, height=height, world_T_cam=world_T_cam)], root=root))
+    return root
+
+
+def test_culling_ignores_what_no_camera_saw(tmp_path):
     # the reference is a large plane; the camera sees only |x|, |y| < 0.5; the prediction is that part
     ref = grid_plane(20, -1, 1, -1, 1)
     seen_part = grid_plane(10, -0.5, 0.5, -0.5, 0.5)
-    view = PinholeView(
-        np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]]),
-        look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 1.0, 0.0])),
-        100,
-        100,
-    )
-    monkeypatch.setattr(compare, "views_from_capture", lambda path: [view])
+    K = np.array([[100.0, 0, 50], [0, 100.0, 50], [0, 0, 1]])
+    pose = look_at(np.array([0.0, 0.0, 1.0]), np.zeros(3), np.array([0.0, 1.0, 0.0]))
+    capture = _one_camera_capture(tmp_path / "capture", K, pose, 100, 100)
+    (view,) = compare.views_from_capture(capture)  # the camera back through transforms.json (OpenGL there)
+    assert (view.width, view.height) == (100, 100)
+    assert np.allclose(view.K, K) and np.allclose(view.world_T_cam, pose, atol=1e-9)
     write(tmp_path / "ref.ply", ref)
     write(tmp_path / "part.ply", seen_part)
     cfg = dict(reference=tmp_path / "ref.ply", meshes=(tmp_path / "part.ply",), report=tmp_path / "r", samples=SAMPLES, threshold=0.02)
     uncut, _ = compare.compare_meshes(CompareConfig(**cfg), log=lambda *_: None)
-    culled, settings = compare.compare_meshes(CompareConfig(**cfg, cull_to_views=tmp_path), log=lambda *_: None)
+    culled, settings = compare.compare_meshes(CompareConfig(**cfg, cull_to_views=capture), log=lambda *_: None)
     assert uncut[0].metrics.recall == pytest.approx(0.25, abs=0.02)
     assert culled[0].metrics.recall > 0.99 and culled[0].metrics.precision > 0.99
     assert settings["reference_samples_compared"] == pytest.approx(0.25 * SAMPLES, rel=0.05)
