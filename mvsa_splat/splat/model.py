@@ -22,13 +22,18 @@ import contextlib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, Iterator, List, Literal, Optional, Tuple, Type, Union
+from typing import Callable, Dict, Iterator, List, Literal, Optional, Tuple, Type, Union
 
 import torch
 import torch.nn.functional as F
 from nerfstudio.cameras.cameras import Cameras
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
 
+from mvsa.camera import flip_opencv_opengl
+from mvsa.geometry import invert_rigid
+from mvsa_splat.raster import tiles
+from mvsa_splat.raster.project import sh_colors
+from mvsa_splat.raster.select import get_rasterization, gsplat_cuda_works
 from mvsa_splat.splat import losses
 from mvsa_splat.splat.datamanager import MAP_KEYS, batch_maps, downscale_maps, nearest_resize, resize_maps
 
@@ -38,8 +43,10 @@ def masked_area_mean(mask: torch.Tensor, factor: int) -> torch.Tensor:
     return F.avg_pool2d(mask.permute(2, 0, 1)[None], factor, stride=factor)[0].permute(1, 2, 0)
 
 
-_D = losses.load_loss_defaults()
-REGULARISER_TERMS = ("depth", "normal", "depth_normal", "flatten")
+GAUSSIAN_PARAMS = ("means", "quats", "scales", "opacities", "features_dc", "features_rest")
+"""Splatfacto's per-Gaussian parameters (scales and opacities before exp / sigmoid)."""
+REGULARISER_TERMS = tuple(t for t, cls in losses.LOSS_TERM_CONFIGS.items() if issubclass(cls, losses.TermConfig))
+"""depth, normal, depth_normal, flatten: the terms with a weight and warm-up."""
 
 
 @dataclass
@@ -51,72 +58,35 @@ class MVSASplatfactoModelConfig(SplatfactoModelConfig):
     """Use the MVSA priors. False = plain Splatfacto (same rasteriser), for comparisons."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
     """auto: gsplat's CUDA rasteriser on CUDA devices, the pure-PyTorch tile rasteriser elsewhere."""
-    depth_loss: losses.DepthLossKind = _D["depth"]["kind"]
-    """Depth term: l1 (official), log_l1, edge_aware_log_l1 or scale_invariant."""
-    depth_weight: float = _D["depth"]["weight"]
-    """Weight of the depth term (0 = off)."""
-    depth_start: int = _D["depth"]["start"]
-    """Step at which the depth term starts."""
-    depth_ramp: int = _D["depth"]["ramp"]
-    """Steps over which the depth weight ramps linearly from 0 to depth_weight."""
-    depth_edge_gamma: float = _D["depth"]["edge_gamma"]
-    """edge_aware_log_l1: per-pixel weight exp(-gamma |grad image|)."""
-    normal_weight: float = _D["normal"]["weight"]
-    """Weight of L1 + (1 - cos) between rendered Gaussian normals and MVSA normals (0 = off)."""
-    normal_start: int = _D["normal"]["start"]
-    """Step at which the normal term starts."""
-    normal_ramp: int = _D["normal"]["ramp"]
-    """Steps over which the normal weight ramps up."""
-    depth_normal_weight: float = _D["depth_normal"]["weight"]
-    """Weight of L1 + (1 - cos) between normals of the rendered depth and MVSA normals (0 = off)."""
-    depth_normal_start: int = _D["depth_normal"]["start"]
-    """Step at which the depth-normal term starts."""
-    depth_normal_ramp: int = _D["depth_normal"]["ramp"]
-    """Steps over which the depth-normal weight ramps up."""
-    depth_normal_temperature: float = _D["depth_normal"]["temperature"]
-    """VCR-GauS weight exp((cos(n_gaussian, n_mvsa) - 1) / temperature); <= 0 disables the weighting."""
-    flatten_weight: float = _D["flatten"]["weight"]
-    """Weight of the mean smallest Gaussian scale (0 = off)."""
-    flatten_start: int = _D["flatten"]["start"]
-    """Step at which the flattening term starts."""
-    flatten_ramp: int = _D["flatten"]["ramp"]
-    """Steps over which the flattening weight ramps up."""
-    confidence_threshold: float = _D["confidence"]["threshold"]
-    """Ignore pixels whose MVSA confidence is below this."""
-    confidence_soft: bool = _D["confidence"]["soft"]
-    """Weight the remaining pixels by their MVSA confidence (else 1)."""
+    depth: losses.DepthTermConfig = field(default_factory=losses.loss_default("depth"))
+    """Depth term between the rendered expected depth and the MVSA depth."""
+    normal: losses.TermConfig = field(default_factory=losses.loss_default("normal"))
+    """L1 + (1 - cos) between the rendered Gaussian normals (shortest scale axis) and the MVSA normals."""
+    depth_normal: losses.DepthNormalTermConfig = field(default_factory=losses.loss_default("depth_normal"))
+    """L1 + (1 - cos) between the normals of the rendered depth (its gradients) and the MVSA normals."""
+    flatten: losses.TermConfig = field(default_factory=losses.loss_default("flatten"))
+    """Mean over Gaussians of the smallest scale (nerfstudio units), as the official regsplatfacto."""
+    confidence: losses.ConfidenceConfig = field(default_factory=losses.loss_default("confidence"))
+    """Which pixels of the MVSA maps the image terms use (all are also limited to valid MVSA depth)."""
 
 
 def viewmat_from_c2w(camera_to_worlds: torch.Tensor) -> torch.Tensor:
     """gsplat view matrices [C, 4, 4] (world -> OpenCV camera) of nerfstudio camera-to-worlds
-    [C, 3, 4] (OpenGL camera frame): flip the y and z axes, then invert the rigid transform."""
-    R = camera_to_worlds[:, :3, :3] * camera_to_worlds.new_tensor([1.0, -1.0, -1.0])  # [C, 3, 3]
-    T = camera_to_worlds[:, :3, 3:4]  # [C, 3, 1]
-    R_inv = R.transpose(1, 2)
-    viewmat = torch.zeros(R.shape[0], 4, 4, device=R.device, dtype=R.dtype)
-    viewmat[:, 3, 3] = 1.0
-    viewmat[:, :3, :3] = R_inv
-    viewmat[:, :3, 3:4] = -torch.bmm(R_inv, T)
-    return viewmat
+    [C, 3, 4] (OpenGL camera frame): the inverse of the OpenCV camera-to-world (differentiable)."""
+    return invert_rigid(flip_opencv_opengl(camera_to_worlds))  # [C, 4, 4]
 
 
 def evaluate_sh(sh_degree: int, coeffs: torch.Tensor, means: torch.Tensor, viewmat: torch.Tensor) -> torch.Tensor:
-    """View-dependent colours [1, N, 3] as gsplat computes them inside ``rasterization`` for
-    SH coefficients [N, K, 3] seen from viewmat [1, 4, 4]: clamp_min(SH(dir) + 0.5, 0)."""
-    campos = torch.linalg.inv(viewmat[0])[:3, 3]  # [3]
-    dirs = means - campos  # [N, 3]
-    if coeffs.is_cuda:
+    """View-dependent colours [1, N, 3] of SH coefficients [N, K, 3] seen from viewmat [1, 4, 4],
+    clamp_min(SH(dir) + 0.5, 0), as the rasteriser computes them inside ``rasterization``: with
+    gsplat's kernel on a GPU where it works, with the CPU rasteriser's elsewhere."""
+    if coeffs.is_cuda and gsplat_cuda_works(coeffs.device.index or 0):
         from gsplat import spherical_harmonics
 
-        colours = spherical_harmonics(sh_degree, dirs, coeffs)
-    else:
-        from gsplat.cuda._torch_impl import _eval_sh_bases_fast
-
-        # only the bases of the degree in use (gsplat's torch reference pads to all K)
-        num_bases = (sh_degree + 1) ** 2
-        bases = _eval_sh_bases_fast(num_bases, F.normalize(dirs, dim=-1))  # [N, num_bases]
-        colours = (bases[..., None] * coeffs[:, :num_bases]).sum(dim=-2)  # [N, 3]
-    return torch.clamp_min(colours + 0.5, 0.0)[None]
+        campos = torch.linalg.inv(viewmat[0])[:3, 3]  # [3]
+        return torch.clamp_min(spherical_harmonics(sh_degree, means - campos, coeffs) + 0.5, 0.0)[None]
+    every_one_visible = torch.ones(1, means.shape[0], dtype=torch.int32, device=means.device)  # [1, N]
+    return sh_colors(sh_degree, coeffs, means, viewmat, every_one_visible)
 
 
 # ----------------------------------------------------------------------------- LPIPS offline
@@ -188,18 +158,20 @@ class MVSASplatfactoModel(SplatfactoModel):
             self.gauss_params["features_dc"].data.copy_(dc)
             self.gauss_params["features_rest"].data.zero_()
         self._last_K: Optional[torch.Tensor] = None
+        if self.config.rasterize_mode not in ("antialiased", "classic"):  # Splatfacto checks it at each render
+            raise ValueError(f"--pipeline.model.rasterize-mode {self.config.rasterize_mode!r}: use 'classic' or 'antialiased'")
 
     # --------------------------------------------------------------- rendering
 
-    def _rasterization(self):
-        choice = self.config.rasterizer
-        if choice == "auto":
-            choice = "gsplat" if self.device.type == "cuda" else "torch"
-        if choice == "gsplat":
+    def _rasterization(self) -> Callable:
+        """gsplat's ``rasterization`` or ours (the same signature), as --pipeline.model.rasterizer says."""
+        if self.config.rasterizer == "auto":
+            return get_rasterization(self.device)
+        if self.config.rasterizer == "gsplat":
             from gsplat.rendering import rasterization
-        else:
-            from mvsa_splat.raster.tiles import rasterization
-        return rasterization
+
+            return rasterization
+        return tiles.rasterization
 
     def _needed_renders(self) -> Tuple[bool, bool]:
         """(expected depth, Gaussian normals): what this render must carry. Evaluation renders
@@ -209,108 +181,101 @@ class MVSASplatfactoModel(SplatfactoModel):
         cfg = self.config
         active = {t for t in REGULARISER_TERMS if cfg.regularise and self._term_weight(t) > 0}
         depth = cfg.output_depth_during_training or bool(active & {"depth", "depth_normal"})
-        normals = "normal" in active or ("depth_normal" in active and cfg.depth_normal_temperature > 0)
+        normals = "normal" in active or ("depth_normal" in active and cfg.depth_normal.temperature > 0)
         return depth or normals, normals
 
-    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
-        if not isinstance(camera, Cameras):
-            print("Called get_outputs with not a camera")
-            return {}
+    def _gaussians_in_crop(self) -> Optional[Dict[str, torch.Tensor]]:
+        """The Gaussians' parameters (N rows each) inside the viewer's crop box, as Splatfacto crops
+        them (evaluation only); None when the box holds none."""
+        params = {name: self.gauss_params[name] for name in GAUSSIAN_PARAMS}
+        if self.crop_box is None or self.training:
+            return params
+        inside = self.crop_box.within(self.means).squeeze()
+        return {name: value[inside] for name, value in params.items()} if inside.sum() > 0 else None
+
+    def _camera_matrices(self, camera: Cameras) -> Tuple[torch.Tensor, torch.Tensor, int, int]:
+        """(view matrix [1, 4, 4], K [1, 3, 3], width, height) at the render's resolution, on the
+        model's device: Splatfacto puts K on ``.cuda()`` and compiles its view matrix with
+        torch.compile (minutes on a CPU)."""
         if self.training:
             assert camera.shape[0] == 1, "Only one camera at a time"
             camera_to_worlds = self.camera_optimizer.apply_to_camera(camera)
         else:
             camera_to_worlds = camera.camera_to_worlds
-
-        crop_ids = None
-        if self.crop_box is not None and not self.training:
-            crop_ids = self.crop_box.within(self.means).squeeze()
-            if crop_ids.sum() == 0:
-                return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
-        pick = (lambda t: t[crop_ids]) if crop_ids is not None else (lambda t: t)
-        means, quats, log_scales = pick(self.means), pick(self.quats), pick(self.scales)
-        opacities, features_dc, features_rest = pick(self.opacities), pick(self.features_dc), pick(self.features_rest)
-
-        scale_fac = self._get_downscale_factor()
-        camera.rescale_output_resolution(1 / scale_fac)
-        viewmat = viewmat_from_c2w(camera_to_worlds.to(self.device))  # [1, 4, 4]
+        factor = self._get_downscale_factor()
+        camera.rescale_output_resolution(1 / factor)
         K = camera.get_intrinsics_matrices().to(self.device)  # [1, 3, 3]
-        W, H = int(camera.width.item()), int(camera.height.item())
-        self.last_size = (H, W)
-        camera.rescale_output_resolution(scale_fac)  # type: ignore
-        self._last_K = K[0]
-        if self.config.rasterize_mode not in ["antialiased", "classic"]:
-            raise ValueError(f"Unknown rasterize_mode: {self.config.rasterize_mode}")
+        width, height = int(camera.width.item()), int(camera.height.item())
+        camera.rescale_output_resolution(factor)
+        return viewmat_from_c2w(camera_to_worlds.to(self.device)), K, width, height
 
-        sh_degree_to_use = None
-        if self.config.sh_degree > 0:
-            sh_degree_to_use = min(self.step // self.config.sh_degree_interval, self.config.sh_degree)
-        with_depth, with_normals = self._needed_renders()
-        if with_normals:
-            if sh_degree_to_use is not None:
-                coeffs = torch.cat((features_dc[:, None, :], features_rest), dim=1)  # [N, K, 3]
-                rgb_colours = evaluate_sh(sh_degree_to_use, coeffs, means, viewmat)  # [1, N, 3]
-            else:
-                rgb_colours = torch.sigmoid(features_dc)[None]  # [1, N, 3]
-            normals = losses.gaussian_normals(means, quats, log_scales, viewmat[0])[None]  # [1, N, 3]
-            colours = torch.cat((rgb_colours, normals), dim=-1)  # [1, N, 6]
-            sh_arg, render_mode = None, "RGB+ED"
+    def _colours(self, gaussians: Dict[str, torch.Tensor], viewmat: torch.Tensor, with_normals: bool) -> Tuple[torch.Tensor, Optional[int]]:
+        """(colours, sh_degree) for the rasteriser. Without normals Splatfacto's: the SH coefficients
+        [N, K, 3] (sigmoid colours [N, 3] at SH degree 0). With them the colours are evaluated here
+        and the Gaussian normals ride along as three more channels, [1, N, 6], so that one pass
+        renders both."""
+        cfg = self.config
+        sh_degree = min(self.step // cfg.sh_degree_interval, cfg.sh_degree) if cfg.sh_degree > 0 else None
+        coeffs = torch.cat((gaussians["features_dc"][:, None, :], gaussians["features_rest"]), dim=1)  # [N, K, 3]
+        if not with_normals:
+            return (coeffs if sh_degree is not None else torch.sigmoid(coeffs).squeeze(1)), sh_degree
+        if sh_degree is None:
+            rgb = torch.sigmoid(gaussians["features_dc"])[None]  # [1, N, 3]
         else:
-            colours = torch.cat((features_dc[:, None, :], features_rest), dim=1)
-            if sh_degree_to_use is None:
-                colours = torch.sigmoid(colours).squeeze(1)
-            sh_arg = sh_degree_to_use
-            render_mode = "RGB+ED" if with_depth else "RGB"
+            rgb = evaluate_sh(sh_degree, coeffs, gaussians["means"], viewmat)  # [1, N, 3]
+        normals = losses.gaussian_normals(gaussians["means"], gaussians["quats"], gaussians["scales"], viewmat[0])
+        return torch.cat((rgb, normals[None]), dim=-1), None  # [1, N, 6]
 
-        render, alpha, self.info = self._rasterization()(
-            means=means,
-            quats=quats,
-            scales=torch.exp(log_scales),
-            opacities=torch.sigmoid(opacities).squeeze(-1),
-            colors=colours,
-            viewmats=viewmat,
-            Ks=K,
-            width=W,
-            height=H,
-            packed=False,
-            near_plane=0.01,
-            far_plane=1e10,
-            render_mode=render_mode,
-            sh_degree=sh_arg,
-            sparse_grad=False,
-            absgrad=self.strategy.absgrad,
-            rasterize_mode=self.config.rasterize_mode,
-        )
-        if self.training:
-            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
-
-        background = self._get_background_color()
-        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)
-        if self.config.use_bilateral_grid and self.training:
-            if camera.metadata is not None and "cam_idx" in camera.metadata:
-                rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], H, W)
-
-        outputs: Dict[str, Union[torch.Tensor, List]] = {}
-        if render_mode == "RGB+ED":
-            depth = render[..., -1:]
-            outputs["depth"] = torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0)  # [H, W, 1]
-        else:
-            outputs["depth"] = None  # type: ignore[assignment]
+    def _outputs(self, camera: Cameras, render: torch.Tensor, alpha: torch.Tensor, with_depth: bool, with_normals: bool) -> Dict:
+        """Splatfacto's outputs of render [1, H, W, 3 (+3 normals) (+1 expected depth)] and alpha
+        [1, H, W, 1]: rgb over the background (bilateral grid in training), depth (None without),
+        accumulation, background; plus "normal" [H, W, 3] (unit) when rendered."""
+        height, width = alpha.shape[1:3]
+        background = self._get_background_color()  # [3]
+        rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)  # [1, H, W, 3]
+        if self.config.use_bilateral_grid and self.training and camera.metadata is not None and "cam_idx" in camera.metadata:
+            rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], height, width)
+        depth = render[..., -1:] if with_depth else None  # [1, H, W, 1]
+        outputs: Dict = {
+            "rgb": rgb.squeeze(0),
+            "depth": torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0) if depth is not None else None,
+            "accumulation": alpha.squeeze(0),
+            "background": background if self.training else background.expand(height, width, 3),
+        }
         if with_normals:
             normal = losses.normalise(render[0, ..., 3:6].permute(2, 0, 1).contiguous())  # [3, H, W]
             outputs["normal"] = normal.permute(1, 2, 0)  # [H, W, 3] (a view)
-        if background.shape[0] == 3 and not self.training:
-            background = background.expand(H, W, 3)
-        outputs.update({"rgb": rgb.squeeze(0), "accumulation": alpha.squeeze(0), "background": background})
         return outputs
+
+    def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
+        """Splatfacto's render, step for step, with three differences (one method each): the
+        camera matrices on the model's device, the rasteriser, and the extra channels."""
+        if not isinstance(camera, Cameras):
+            raise TypeError(f"{type(self).__name__}.get_outputs takes a nerfstudio Cameras, got {type(camera).__name__}")
+        gaussians = self._gaussians_in_crop()
+        if gaussians is None:
+            return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
+        viewmat, K, width, height = self._camera_matrices(camera)
+        self._last_K = K[0]  # the depth-normal term differentiates the depth with it
+        with_depth, with_normals = self._needed_renders()
+        colours, sh_degree = self._colours(gaussians, viewmat, with_normals)
+        render, alpha, self.info = self._rasterization()(
+            means=gaussians["means"], quats=gaussians["quats"], scales=torch.exp(gaussians["scales"]),
+            opacities=torch.sigmoid(gaussians["opacities"]).squeeze(-1), colors=colours, viewmats=viewmat, Ks=K,
+            width=width, height=height, packed=False, near_plane=0.01, far_plane=1e10,
+            render_mode="RGB+ED" if with_depth else "RGB", sh_degree=sh_degree, sparse_grad=False,
+            absgrad=self.strategy.absgrad, rasterize_mode=self.config.rasterize_mode,
+        )
+        if self.training:
+            self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
+        return self._outputs(camera, render, alpha, with_depth, with_normals)
 
     # --------------------------------------------------------------- regularisers
 
     def _term_weight(self, term: str) -> float:
-        cfg = self.config
-        return losses.ramp_weight(
-            self.step, getattr(cfg, f"{term}_weight"), getattr(cfg, f"{term}_start"), getattr(cfg, f"{term}_ramp")
-        )
+        """The current weight of regulariser ``term`` (one of REGULARISER_TERMS)."""
+        term_config: losses.TermConfig = getattr(self.config, term)
+        return term_config.weight_at(self.step)
 
     def _priors_at_render_size(self, batch: Dict, size: Tuple[int, int]) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(depth [H, W], normal [3, H, W], weight [H, W]) of the MVSA maps at the render's size:
@@ -332,10 +297,11 @@ class MVSASplatfactoModel(SplatfactoModel):
         if factor > 1 and depth.shape[0] // factor == size[0] and depth.shape[1] // factor == size[1]:
             depth, normal, conf = downscale_maps(depth, normal, conf, factor)
         depth, normal, conf = resize_maps(depth, normal, conf, size)
-        if self.config.confidence_threshold <= 0 and self.config.confidence_soft:
+        confidence = self.config.confidence
+        if confidence.threshold <= 0 and confidence.soft:
             weight = conf[..., 0]  # the dataset zeroes the confidence of invalid depth
         else:
-            weight = losses.prior_weight(depth[..., 0], conf[..., 0], self.config.confidence_threshold, self.config.confidence_soft)
+            weight = losses.prior_weight(depth[..., 0], conf[..., 0], confidence.threshold, confidence.soft)
         if "mask" in batch:
             mask = batch["mask"].float().to(self.device)
             mask = nearest_resize(masked_area_mean(mask, factor) if factor > 1 else mask, size)[..., 0]
@@ -363,16 +329,17 @@ class MVSASplatfactoModel(SplatfactoModel):
         normal = outputs.get("normal")  # rendered when a term needs it
         normal = normal.permute(2, 0, 1) if normal is not None else None  # [3, H, W]
         if "depth" in image_terms:
-            image = self.get_gt_img(batch["image"])[..., :3] if self.config.depth_loss == "edge_aware_log_l1" else None
+            depth_cfg = self.config.depth
+            image = self.get_gt_img(batch["image"])[..., :3] if depth_cfg.kind == "edge_aware_log_l1" else None
             terms["depth"] = losses.depth_loss(
-                depth, prior_depth, weight, self.config.depth_loss, image, self.config.depth_edge_gamma
+                depth, prior_depth, weight, depth_cfg.kind, image, depth_cfg.edge_gamma
             )
         if "normal" in image_terms and normal is not None:
             terms["normal"] = losses.normal_loss(normal, prior_normal, weight)
         if "depth_normal" in image_terms:
             assert self._last_K is not None
             depth_normal = losses.normals_from_rendered_depth(depth, self._last_K)
-            temperature = self.config.depth_normal_temperature
+            temperature = self.config.depth_normal.temperature
             terms["depth_normal"] = losses.depth_normal_loss(
                 depth_normal, prior_normal, weight, normal if temperature > 0 and normal is not None else None,
                 max(temperature, 1e-6),
