@@ -32,7 +32,7 @@ from mvsa.config import (  # noqa: F401  (re-exported)
     UnsupportedResolutionError,
     VitConfig,
     check_resolution,
-    config_path,
+    config_file,
     load_config,
 )
 from mvsa.inputs import (  # noqa: F401  (re-exported)
@@ -516,8 +516,6 @@ def build_model(
             weights right after with ``load_state_dict(..., assign=True)`` (one copy in memory).
     """
     if config is None:
-        if kind not in ("hero", "dot"):
-            raise ValueError(f"unknown MVSA kind {kind!r}: use 'hero' or 'dot'")
         config = load_config(kind)
     if resolution is not None:
         config = dataclasses.replace(config, resolution=check_resolution(resolution))
@@ -549,7 +547,7 @@ __all__ = [
     "VitConfig",
     "build_model",
     "check_resolution",
-    "config_path",
+    "config_file",
     "cpu_has_native_bf16",
     "load_config",
     "RESOLUTION_MULTIPLE",

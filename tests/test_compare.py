@@ -243,7 +243,8 @@ def test_cli_writes_the_report(tmp_path, capsys):
     written = json.loads((out / "metrics.json").read_text())
     assert list(written) == ["near", "far one"]
     for values in written.values():
-        assert set(values) == set(metrics.METRIC_NAMES)
+        # the names README documents, written out (METRIC_NAMES is what writes them)
+        assert set(values) == {"accuracy", "completion", "chamfer", "precision", "recall", "fscore", "normal_consistency"}
         assert all(isinstance(v, float) for v in values.values())
     assert written["near"]["fscore"] > 0.95 and written["far one"]["fscore"] == 0.0
     assert written["far one"]["accuracy"] == pytest.approx(0.2, rel=0.05)

@@ -9,6 +9,10 @@ import pytest
 
 from mvsa_splat.cli import SUBCOMMANDS
 
+# The subcommands README's command table documents, written out here: taken from SUBCOMMANDS itself, a
+# subcommand dropped from the CLI would also drop out of the test.
+DOCUMENTED_SUBCOMMANDS = ("synth", "precompute", "mesh", "compare", "demo")
+
 
 def _run(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=300)
@@ -26,13 +30,14 @@ def test_mvsa_imports_neither_nerfstudio_nor_open3d():
 
 
 def test_cli_lists_every_subcommand():
+    assert sorted(SUBCOMMANDS) == sorted(DOCUMENTED_SUBCOMMANDS)
     result = _run("-m", "mvsa_splat", "--help")
     assert result.returncode == 0, result.stderr
-    for name in SUBCOMMANDS:
+    for name in DOCUMENTED_SUBCOMMANDS:
         assert name in result.stdout
 
 
-@pytest.mark.parametrize("name", sorted(SUBCOMMANDS))
+@pytest.mark.parametrize("name", DOCUMENTED_SUBCOMMANDS)
 def test_subcommand_help(name):
     result = _run("-m", "mvsa_splat", name, "--help")
     assert result.returncode == 0, result.stderr[-2000:]
