@@ -1,24 +1,25 @@
 # MVSAnywhere "hero" model: the architecture of the official configs/models/mvsanywhere_model.yaml
 # (view_agnostic_mlp_feature_volume, resnet matching encoder, dinov2_vitb14, vit_encoder, dpt).
-# Read by mvsa.build_model("hero"); every key is a field of mvsa.model.MVSAConfig.
+# Read by mvsa.build_model("hero") (mvsa.config.load_config). Every key is a field of
+# mvsa.config.MVSAConfig (vit: VitConfig); what it means is that field's docstring.
 kind: hero
-cost_volume: view_agnostic_mlp     # per-source metadata MLP, softmax over sources
-resolution: [480, 640]             # model input H, W (multiples of 16)
+cost_volume: view_agnostic_mlp
+resolution: [480, 640]
 num_depth_planes: 64
-matching_scale: 0.25               # matching features and cost volume at 1/4 of the input
+matching_scale: 0.25
 matching_feature_dims: 16
-mlp_channels: [46, 32, 32, 2]      # hero MLP: 2*16 features + 14 metadata -> (score, weight)
+mlp_channels: [46, 32, 32, 2]
 vit:
   embed_dim: 768
   depth: 12
   num_heads: 12
   mlp_ratio: 4.0
   patch_size: 14
-  pos_grid: 37                     # 518 / 14: DINOv2's training position grid
+  pos_grid: 37
   interpolate_offset: 0.1
-mono_layers: [0, 2, 4, 5, 8, 11]   # DINOv2 blocks returned (with the final norm)
-fused_blocks: [2, 5, 8, 11]        # CV-ViT blocks preceded by mono layers 2..5
-cv_output_blocks: [2, 5, 8, 11]    # CV-ViT blocks whose tokens go to the DPT head
+mono_layers: [0, 2, 4, 5, 8, 11]
+fused_blocks: [2, 5, 8, 11]
+cv_output_blocks: [2, 5, 8, 11]
 patch_embed_channels: [128, 256]
 patch_embed_projections: [96, 192]
 dpt_features: 128

@@ -103,3 +103,31 @@ def test_meta_init_allocates_no_parameters_and_loads_by_assignment():
 def test_unknown_kind_is_refused():
     with pytest.raises(ValueError, match="hero"):
         mvsa.build_model("giant", init="empty")
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda d: d.pop("num_depth_planes"), r"missing keys \['num_depth_planes'\]"),
+        (lambda d: d["vit"].update(num_head=12), r"vit: unknown keys \['num_head'\]"),
+        (lambda d: d.update(cost_volume="mlp"), r"cost_volume must be one of \('view_agnostic_mlp', 'dot'\)"),
+        (lambda d: d.update(fused_blocks=5), r"fused_blocks must be a list, got 5"),
+    ],
+    ids=["missing-key", "misspelt-vit-key", "unknown-cost-volume", "scalar-for-a-list"],
+)
+def test_a_malformed_architecture_file_is_named_with_what_is_wrong(tmp_path, monkeypatch, edit, message):
+    import yaml
+
+    import mvsa.config
+
+    data = yaml.safe_load(mvsa.config.config_file("mvsa_dot.yaml").read_text(encoding="utf-8"))
+    edit(data)
+    path = tmp_path / "mvsa_dot.yaml"
+    path.write_text(yaml.safe_dump(data), encoding="utf-8")
+    monkeypatch.setattr(mvsa.config, "config_file", lambda name: tmp_path / name)
+    with pytest.raises(mvsa.config.ConfigFileError, match=message) as caught:
+        mvsa.build_model("dot", init="meta")
+    assert str(path) in str(caught.value) and "restore the file" in str(caught.value)
+    (tmp_path / "mvsa_dot.yaml").unlink()
+    with pytest.raises(mvsa.config.ConfigFileError, match="mvsa_dot.yaml not found"):
+        load_config("dot")
