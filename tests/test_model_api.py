@@ -6,6 +6,7 @@ given depth ranges, precomputed features, precision/dtype, and clear errors for 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -14,19 +15,20 @@ import pytest
 import torch
 
 import mvsa
-from mvsa.model import MVSAConfig, MVSAInputError, VitConfig
+from mvsa.model import MVSAConfig, MVSAInputError, load_config
 
 H, W = 64, 96
 
 
 def tiny_config(kind: str = "hero") -> MVSAConfig:
-    return MVSAConfig(
-        kind=kind,
-        cost_volume="view_agnostic_mlp" if kind == "hero" else "dot",
+    """The architecture of ``configs/mvsa_<kind>.yaml``, narrowed and shortened."""
+    full = load_config(kind)
+    return dataclasses.replace(
+        full,
         resolution=(H, W),
         num_depth_planes=16,
         mlp_channels=(46, 16, 16, 2),
-        vit=VitConfig(embed_dim=48, depth=4, num_heads=2, mlp_ratio=2.0),
+        vit=dataclasses.replace(full.vit, embed_dim=48, depth=4, num_heads=2, mlp_ratio=2.0),
         mono_layers=(0, 1, 2, 3),
         fused_blocks=(2, 3),
         cv_output_blocks=(0, 1, 2, 3),
