@@ -45,7 +45,6 @@ def _pipeline(data: Path, **model_overrides):
     config = copy.deepcopy(mvsa_splatfacto.config)
     for key, value in model_overrides.items():
         setattr(config.pipeline.model, key, value)
-    config.pipeline.__post_init__()
     config.pipeline.datamanager.data = data
     config.pipeline.datamanager.cache_images = "cpu"
     config.pipeline.datamanager.dataparser.train_split_fraction = 0.8  # 5 training views, 1 for evaluation
@@ -79,20 +78,89 @@ def test_config_module_does_not_import_nerfstudio_method_configs():
 # ----------------------------------------------------------------------------- data
 
 
-def test_capture_without_maps_gets_one_clear_error(captures):
+def test_regularise_true_without_maps_fails_before_training_naming_the_command(captures, tmp_path):
+    """The datamanager attaches maps where they exist; the model refuses at set-up (before any
+    step) when it regularises and a training view has none, naming the folder and the command."""
+    import shutil
+
     from mvsa_splat.splat.datamanager import MissingMVSAMapsError
 
-    with pytest.raises(MissingMVSAMapsError, match=r"run `mvsa_splat precompute --data .*bare`"):
+    with pytest.raises(MissingMVSAMapsError, match=r"5 of 5 training views .* in .*bare/mvsa .*run `mvsa_splat precompute --data .*bare`"):
         _pipeline(captures["bare"])
+    partial = tmp_path / "partial"
+    shutil.copytree(captures["plain"], partial)
+    for path in sorted((partial / "mvsa" / "depth").glob("*.npy"))[:2]:  # at least one is a training view
+        path.unlink()
+    with pytest.raises(MissingMVSAMapsError, match=r"^[12] of 5 training views .*--pipeline.model.regularise False"):
+        _pipeline(partial)
 
 
-def test_regularise_false_is_plain_splatfacto_without_maps(captures):
+def test_a_batch_without_maps_fails_at_the_first_step_when_no_datamanager_said(captures):
+    """A datamanager that does not record which views have maps: the first batch without them stops
+    training with the same kind of error instead of a KeyError."""
+    from mvsa_splat.splat.datamanager import MAP_KEYS, MissingMVSAMapsError
+
+    pipeline = _pipeline(captures["plain"])
+    camera, batch = pipeline.datamanager.next_train(0)
+    bare_batch = {key: value for key, value in batch.items() if key not in MAP_KEYS}
+    outputs = pipeline.model.get_outputs(camera)
+    with pytest.raises(MissingMVSAMapsError, match=r"mvsa_splat precompute --data CAPTURE"):
+        pipeline.model.get_loss_dict(outputs, bare_batch)
+
+
+def test_regularise_false_trains_plain_splatfacto_without_maps(captures):
     pipeline = _pipeline(captures["bare"], regularise=False)
-    assert pipeline.datamanager.config.require_maps is False
-    _, loss_dict, metrics = pipeline.get_train_loss_dict(step=0)
-    assert set(loss_dict) == {"main_loss", "scale_reg"}
-    assert not any(key.startswith("mvsa/") for key in metrics)
-    assert "normal" not in pipeline.model.get_outputs(pipeline.datamanager.next_train(1)[0])
+    model = pipeline.model
+    params = [p for group in model.get_gaussian_param_groups().values() for p in group]
+    optimiser = torch.optim.Adam(params, lr=1e-2)
+    before = model.means.detach().clone()
+    for step in range(3):
+        model.step_cb(SimpleNamespace(optimizers={}), step)
+        _, loss_dict, metrics = pipeline.get_train_loss_dict(step=step)
+        assert set(loss_dict) == {"main_loss", "scale_reg"}
+        assert not any(key.startswith("mvsa/") for key in metrics)
+        optimiser.zero_grad()
+        sum(loss_dict.values()).backward()
+        optimiser.step()
+    assert not torch.equal(before, model.means.detach())
+    camera, batch = pipeline.datamanager.next_train(3)
+    assert "mvsa_depth" not in batch and "normal" not in model.get_outputs(camera)
+
+
+def test_loss_terms_are_computed_once_whichever_of_metrics_and_losses_comes_first(captures):
+    """nerfstudio calls get_metrics_dict, then get_loss_dict(metrics_dict); the other order must give
+    the same numbers, each order computing the terms once, and a later render's metrics carry no
+    terms of an earlier one."""
+    pipeline = _pipeline(captures["plain"])
+    model = pipeline.model
+    camera, batch = pipeline.datamanager.next_train(0)
+    calls = []
+    compute = model.regulariser_terms
+    model.regulariser_terms = lambda *args, **kwargs: calls.append(1) or compute(*args, **kwargs)
+
+    def render():
+        torch.manual_seed(1)  # the same random background for both renders
+        return model.get_outputs(camera)
+
+    outputs = render()
+    metrics_first = model.get_metrics_dict(outputs, batch)
+    losses_second = model.get_loss_dict(outputs, batch, metrics_first)
+    assert len(calls) == 1
+    outputs = render()
+    losses_first = model.get_loss_dict(outputs, batch)
+    metrics_second = model.get_metrics_dict(outputs, batch)
+    assert len(calls) == 2
+    terms = ("depth", "normal", "depth_normal", "flatten")
+    for name in terms:
+        loss, metric = losses_second[f"{name}_loss"], metrics_first[f"mvsa/{name}"]
+        assert loss.requires_grad and not metric.requires_grad
+        # one process, the same inputs: equal up to a threaded reduction's order
+        assert torch.allclose(losses_first[f"{name}_loss"], loss, rtol=1e-6, atol=0), name
+        assert torch.allclose(metrics_second[f"mvsa/{name}"], metric, rtol=1e-6, atol=0), name
+        assert torch.allclose(metric * model._term_weight(name), loss.detach(), rtol=1e-6, atol=0), name
+    assert metrics_first["psnr"].item() == pytest.approx(metrics_second["psnr"].item(), rel=1e-6)  # same renders
+    assert not any(key.startswith("mvsa/") for key in model.get_metrics_dict(render(), batch))
+    assert len(calls) == 2
 
 
 def test_seed_colours_and_lpips_are_set_up_on_cpu(captures, monkeypatch, tmp_path):
@@ -186,18 +254,91 @@ def test_scaled_capture_gives_the_same_losses(captures):
 
 
 def test_a_training_step_logs_each_term_and_moves_gaussians(captures):
+    """One iteration as nerfstudio's Trainer runs it (its callbacks, the loss dict, backward, the
+    method's own Adam optimisers): every term is logged, and Adam's first step moves each mean
+    coordinate that has a gradient by its learning rate against the gradient's sign."""
+    import functools
+
+    from nerfstudio.engine.callbacks import TrainingCallbackAttributes, TrainingCallbackLocation
+    from nerfstudio.engine.optimizers import Optimizers
+
+    from mvsa_splat.splat.method_configs import mvsa_splatfacto
+
     pipeline = _pipeline(captures["plain"])
     model = pipeline.model
-    before = model.means.detach().clone()
+    optimizers = Optimizers(copy.deepcopy(mvsa_splatfacto.config.optimizers), pipeline.get_param_groups())
+    attributes = TrainingCallbackAttributes(optimizers=optimizers, grad_scaler=None, pipeline=pipeline, trainer=None)
+    callbacks = pipeline.get_training_callbacks(attributes)
+    before = {name: p.detach().clone() for name, p in model.gauss_params.items()}
+    for callback in callbacks:
+        callback.run_callback_at_location(0, TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
+    optimizers.zero_grad_all()
     _, loss_dict, metrics = pipeline.get_train_loss_dict(step=0)
     for name in ("depth", "normal", "depth_normal", "flatten"):
-        assert f"{name}_loss" in loss_dict and f"mvsa/{name}" in metrics
-        assert not metrics[f"mvsa/{name}"].requires_grad
-    total = sum(loss_dict.values())
-    total.backward()
-    assert model.means.grad is not None and model.means.grad.abs().sum() > 0
-    assert model.quats.grad.abs().sum() > 0  # the normal terms reach the rotations
-    assert torch.equal(before, model.means.detach())
+        assert float(loss_dict[f"{name}_loss"].detach()) > 0 and float(metrics[f"mvsa/{name}"]) > 0, name
+        assert loss_dict[f"{name}_loss"].requires_grad and not metrics[f"mvsa/{name}"].requires_grad
+    functools.reduce(torch.add, loss_dict.values()).backward()
+    grad = model.means.grad.detach().clone()
+    lr = optimizers.optimizers["means"].param_groups[0]["lr"]
+    optimizers.optimizer_step_all()
+    step = model.means.detach() - before["means"]  # [N, 3]
+    for callback in callbacks:  # the strategy's bookkeeping; no densification at step 0
+        callback.run_callback_at_location(0, TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
+    has_grad = grad.abs() > 1e-12
+    assert has_grad.any(dim=-1).float().mean() > 0.1  # this view sees a good part of the Gaussians
+    # Adam's first step is lr * g / (|g| + 1e-15) = lr * sign(g); float32 means of order 1 round it by ~1e-7
+    torch.testing.assert_close(step[has_grad], -lr * grad[has_grad].sign(), rtol=0, atol=1e-6)
+    assert (step[grad == 0] == 0).all()
+    for name in ("quats", "scales", "opacities", "features_dc"):
+        assert not torch.equal(model.gauss_params[name].detach(), before[name]), name
+
+
+def test_the_normal_terms_alone_reach_the_rotations_and_flatten_only_the_scales(captures, monkeypatch):
+    """Back-propagated without the RGB loss (which reaches every parameter): the normal terms move
+    the rotations through the rendered Gaussian normals, not only through how a rotation shapes
+    each footprint (the same render with those normals detached is the control); the flatten term
+    has exactly its analytic gradient on the scales and none anywhere else."""
+    from mvsa_splat.splat import losses
+
+    pipeline = _pipeline(captures["plain"])
+    model = pipeline.model
+    with torch.no_grad():  # the seeds are spheres: give each Gaussian a unique shortest axis
+        model.scales.add_(0.1 * torch.randn(model.scales.shape, generator=torch.Generator().manual_seed(5)))
+    camera, batch = pipeline.datamanager.next_train(0)
+    params = {name: model.gauss_params[name] for name in ("means", "quats", "scales", "opacities", "features_dc", "features_rest")}
+
+    def training_terms():  # as VanillaPipeline.get_train_loss_dict, for this one camera
+        outputs = model(camera)
+        metrics = model.get_metrics_dict(outputs, batch)
+        return model.get_loss_dict(outputs, batch, metrics), metrics
+
+    def grads(loss: torch.Tensor) -> dict:
+        found = torch.autograd.grad(loss, list(params.values()), retain_graph=True, allow_unused=True)
+        return {name: torch.zeros_like(p) if g is None else g for (name, p), g in zip(params.items(), found)}
+
+    loss_dict, metrics = training_terms()
+    normal_terms = grads(loss_dict["normal_loss"] + loss_dict["depth_normal_loss"])
+    rotation = normal_terms["quats"]
+    assert rotation.norm() > 0
+    assert not normal_terms["features_dc"].any() and not normal_terms["features_rest"].any()  # colours do not enter
+    assert grads(loss_dict["depth_normal_loss"])["means"].norm() > 0  # it moves the surface
+
+    real, calls = losses.gaussian_normals, []
+    monkeypatch.setattr(losses, "gaussian_normals", lambda *a, **k: calls.append(1) or real(*a, **k).detach())
+    cut_dict, _ = training_terms()
+    assert calls, "the model no longer renders its normals with losses.gaussian_normals: update this control"
+    footprint_only = grads(cut_dict["normal_loss"] + cut_dict["depth_normal_loss"])["quats"]
+    monkeypatch.undo()
+    assert (rotation - footprint_only).norm() > 0.5 * rotation.norm()
+
+    flatten = grads(loss_dict["flatten_loss"])
+    assert all(not flatten[name].any() for name in params if name != "scales")
+    log_scales = model.scales.detach()  # [N, 3]
+    rows, shortest = torch.arange(len(log_scales)), log_scales.argmin(dim=-1)
+    weight = float(loss_dict["flatten_loss"] / metrics["mvsa/flatten"])  # the term's weight at this step
+    expected = torch.zeros_like(log_scales)  # d/dlog s of mean_i min_k exp(log s_ik)
+    expected[rows, shortest] = weight * torch.exp(log_scales[rows, shortest]) / len(log_scales)
+    torch.testing.assert_close(flatten["scales"], expected, rtol=1e-5, atol=1e-12)
 
 
 # ----------------------------------------------------------------------------- ns-train
