@@ -76,8 +76,10 @@ def _synthesize(cfg: BenchConfig) -> Path:
 
 
 def _planesweep_maps(root: Path, width: int, height: int) -> Optional[Path]:
+    from mvsa_splat.precompute.maps_folder import MapsFolder
+
     output = root / "mvsa_planesweep"
-    if (output / "mvsa_index.json").is_file() and len(list((output / "depth").glob("*.npy"))) > 0:
+    if MapsFolder(output).read_index() is not None and MapsFolder(output).stems():
         return output
     try:
         from mvsa_splat.precompute.run import PrecomputeConfig, run_precompute
@@ -110,7 +112,6 @@ def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: boo
     model.regularise = regularise
     model.resolution_schedule = cfg.resolution_schedule
     model.warmup_length = cfg.refine_start
-    config.pipeline.__post_init__()
     config.set_timestamp()
     torch.manual_seed(cfg.seed)
     trainer = config.setup(local_rank=0, world_size=1)
@@ -173,10 +174,13 @@ def _evaluate(trainer, root: Path) -> Dict[str, float]:
 
 def _map_error(root: Path, maps: Path) -> float:
     """Median abs-rel of a set of maps against the true depth (valid pixels of both)."""
+    from mvsa_splat.precompute.maps_folder import MapsFolder
+
     errors = []
-    for path in sorted((maps / "depth").glob("*.npy")):
-        prior = np.load(path)
-        truth = np.load(root / "ground_truth" / "depth" / path.name)
+    folder = MapsFolder(maps)
+    for stem in folder.stems():
+        prior = folder.load_depth(stem)
+        truth = np.load(root / "ground_truth" / "depth" / f"{stem}.npy")
         if prior.shape != truth.shape:
             continue
         ok = (prior > 0) & (truth > 0)

@@ -2,8 +2,8 @@
 
 Each batch gets, next to ``image`` [H, W, 3]:
 - ``mvsa_depth`` [H, W, 1] float32, z-depth in **nerfstudio units** (the capture's units from
-  ``mvsa_splat precompute`` times ``dataparser_scale / applied_scale``, the factor nerfstudio's
-  dataparser applied to the poses), 0 = invalid (sky, no match);
+  ``mvsa_splat precompute`` times the scale of ``mvsa_splat.captures.dataparser.dataparser_map``,
+  the factor nerfstudio's dataparser applied to the capture's poses), 0 = invalid (sky, no match);
 - ``mvsa_normal`` [H, W, 3] float32, unit vectors in the frame the model renders normals in (the
   OpenCV camera frame of gsplat's view matrices), facing the camera, 0 = invalid;
 - ``mvsa_confidence`` [H, W, 1] float32 in [0, 1] (1 when the precompute wrote none), 0 where
@@ -16,8 +16,8 @@ the model area-averages them with the same factor as Splatfacto's 1/4 -> full re
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Dict, Literal, Optional, Tuple, Type, Union
 
@@ -29,10 +29,10 @@ from nerfstudio.data.datamanagers.full_images_datamanager import FullImageDatama
 from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.data.datasets.base_dataset import InputDataset
 
+from mvsa_splat.captures.dataparser import dataparser_map
+from mvsa_splat.precompute.maps_folder import MapsFolder
+
 MAP_KEYS = ("mvsa_depth", "mvsa_normal", "mvsa_confidence")
-NormalFrame = Literal["opencv", "opengl"]
-RENDER_NORMAL_FRAME: NormalFrame = "opencv"
-"""The camera frame MVSASplatfactoModel renders Gaussian normals in (gsplat's view matrices)."""
 
 
 class MissingMVSAMapsError(FileNotFoundError):
@@ -40,20 +40,52 @@ class MissingMVSAMapsError(FileNotFoundError):
 
 
 class BadMVSAMapError(ValueError):
-    """A precomputed map has the wrong shape, dtype or values."""
+    """The precomputed maps cannot be used with these cameras (the message says why and what to do)."""
+
+
+MAPS_COVERAGE_KEY = "mvsa_maps_coverage"
+"""Key of the training dataset's metadata (handed to the model) holding its MapsCoverage."""
+
+
+@dataclass(frozen=True)
+class MapsCoverage:
+    """Which training views have usable MVSA maps. The datamanager attaches maps where they exist and
+    records this; the model, which alone knows whether it needs them, raises ``problem()``."""
+
+    folder: Path
+    """The maps folder looked in."""
+    capture: Path
+    """The capture (``--data``)."""
+    views: int
+    """Number of training views."""
+    missing: Tuple[Path, ...]
+    """The depth maps of training views that do not exist."""
+    distorted: bool
+    """The cameras are distorted (nerfstudio undistorts and crops their images; maps cannot line up)."""
+
+    def problem(self) -> Optional[Exception]:
+        """The error to raise when training needs the maps; None when every training view has them."""
+        plain = "or train plain Splatfacto with --pipeline.model.regularise False"
+        if self.distorted:
+            return BadMVSAMapError(
+                f"{self.capture}: distorted cameras are not supported by mvsa-splatfacto yet; undistort the "
+                f"capture to PINHOLE first (e.g. COLMAP image_undistorter), then run `mvsa_splat precompute` ({plain})"
+            )
+        if self.missing:
+            return MissingMVSAMapsError(
+                f"{len(self.missing)} of {self.views} training views have no MVSA depth in {self.folder} "
+                f"(first: {self.missing[0]}); run `mvsa_splat precompute --data {self.capture}` first, "
+                f"pass the maps folder with --pipeline.datamanager.mvsa-dir, {plain}"
+            )
+        return None
+
+
+def cameras_distorted(cameras) -> bool:
+    """True when any of nerfstudio's cameras has a non-zero distortion coefficient."""
+    return cameras.distortion_params is not None and bool(torch.any(cameras.distortion_params != 0))
 
 
 # ----------------------------------------------------------------------------- pure helpers
-
-
-def convert_normals(normals_opencv: torch.Tensor, frame: NormalFrame) -> torch.Tensor:
-    """Camera-frame normals [..., 3] from the OpenCV frame (as on disk) into ``frame``:
-    identity for "opencv", (x, -y, -z) for nerfstudio's "opengl" camera frame. Its own inverse."""
-    if frame == "opencv":
-        return normals_opencv
-    if frame == "opengl":
-        return normals_opencv * normals_opencv.new_tensor([1.0, -1.0, -1.0])
-    raise ValueError(f"unknown camera frame {frame!r}; use 'opencv' or 'opengl'")
 
 
 def masked_area_downscale(value: torch.Tensor, valid: torch.Tensor, factor: int) -> Tuple[torch.Tensor, torch.Tensor]:
@@ -118,21 +150,6 @@ def nearest_resize(value: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
     return value[rows.to(value.device)][:, cols.to(value.device)]
 
 
-def _applied_scale(data: Path) -> float:
-    """``applied_scale`` of a nerfstudio transforms.json (1 when absent or not a nerfstudio capture).
-
-    nerfstudio's dataparser multiplies the poses by its scale *before* folding applied_scale into the
-    reported ``dataparser_scale``; the capture's own units are those of the poses in the file."""
-    meta_path = data if data.suffix == ".json" else data / "transforms.json"
-    if not meta_path.is_file():
-        return 1.0
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError):
-        return 1.0
-    return float(meta.get("applied_scale", 1.0))
-
-
 def capture_root(data: Path) -> Path:
     """The capture directory of a ``--data`` path (a directory or its transforms.json)."""
     return data.parent if data.suffix == ".json" else data
@@ -152,73 +169,34 @@ class MVSADataset(InputDataset):
         scale_factor: float = 1.0,
         maps_dir: Optional[Path] = None,
         depth_scale: float = 1.0,
-        normal_frame: NormalFrame = "opencv",
-        require_maps: bool = True,
     ):
         super().__init__(dataparser_outputs, scale_factor)
-        self.maps_dir = maps_dir
+        self.maps = None if maps_dir is None else MapsFolder(maps_dir)
         self.depth_scale = float(depth_scale)
-        self.normal_frame: NormalFrame = normal_frame
-        self.has_maps = maps_dir is not None and all(self._depth_path(i).is_file() for i in range(len(self)))
-        if require_maps:
-            self._check_maps()
+        self.has_maps = self.maps is not None and all(self.maps.has("depth", self._stem(i)) for i in range(len(self)))
 
-    def _depth_path(self, idx: int) -> Path:
-        assert self.maps_dir is not None
-        return self.maps_dir / "depth" / f"{Path(self.image_filenames[idx]).stem}.npy"
-
-    def _check_maps(self) -> None:
-        if self.maps_dir is None:
-            raise MissingMVSAMapsError("no MVSA maps folder given; run `mvsa_splat precompute --data CAPTURE` first")
-        missing = [self._depth_path(i) for i in range(len(self)) if not self._depth_path(i).is_file()]
-        if missing:
-            capture = self.maps_dir.parent
-            raise MissingMVSAMapsError(
-                f"{len(missing)} of {len(self)} training views have no MVSA depth (first: {missing[0]}); "
-                f"run `mvsa_splat precompute --data {capture}` first (or pass --pipeline.datamanager.mvsa-dir)"
-            )
-
-    def _load(self, kind: str, idx: int) -> Optional[np.ndarray]:
-        assert self.maps_dir is not None
-        path = self.maps_dir / kind / f"{Path(self.image_filenames[idx]).stem}.npy"
-        if not path.is_file():
-            return None
-        try:
-            array = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as error:
-            raise BadMVSAMapError(f"{path}: not a readable .npy map ({error}); rerun `mvsa_splat precompute --overwrite`") from error
-        return array
+    def _stem(self, idx: int) -> str:
+        """The key of image idx in the maps folder."""
+        return Path(self.image_filenames[idx]).stem
 
     def load_maps(self, idx: int) -> Optional[Dict[str, torch.Tensor]]:
         """The maps of image idx at the map resolution, converted (depth x depth_scale, normals in
         the render frame), or None when this view has none."""
-        if self.maps_dir is None:
+        stem = self._stem(idx)
+        if self.maps is None or not self.maps.has("depth", stem):
             return None
-        depth = self._load("depth", idx)
-        if depth is None:
-            return None
-        where = self._depth_path(idx)
-        if depth.ndim == 3 and depth.shape[-1] == 1:
-            depth = depth[..., 0]
-        if depth.ndim != 2:
-            raise BadMVSAMapError(f"{where}: depth must be [H, W], got shape {depth.shape}; rerun `mvsa_splat precompute --overwrite`")
-        depth = np.nan_to_num(depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+        depth = np.nan_to_num(self.maps.load_depth(stem), nan=0.0, posinf=0.0, neginf=0.0)  # [H, W]
         height, width = depth.shape
-        normal = self._load("normal", idx)
+        normal = self.maps.load_normal(stem, (height, width))  # [H, W, 3] or None
         if normal is None:
             normal = np.zeros((height, width, 3), np.float32)
-        elif normal.shape != (height, width, 3):
-            raise BadMVSAMapError(f"{where.parent.parent / 'normal'}: normal of {where.stem} must be [{height}, {width}, 3], got {normal.shape}")
-        confidence = self._load("confidence", idx)
+        confidence = self.maps.load_confidence(stem, (height, width))  # [H, W] or None
         if confidence is None:
             confidence = np.ones((height, width), np.float32)
-        elif confidence.shape != (height, width):
-            raise BadMVSAMapError(f"{where.parent.parent / 'confidence'}: confidence of {where.stem} must be [{height}, {width}], got {confidence.shape}")
         depth_t = torch.from_numpy(np.ascontiguousarray(depth))[..., None] * self.depth_scale  # [H, W, 1]
         depth_t = torch.where(depth_t > 0, depth_t, torch.zeros_like(depth_t))
         normal_t = torch.from_numpy(np.nan_to_num(normal.astype(np.float32)))  # [H, W, 3]
-        normal_t = F.normalize(normal_t, dim=-1, eps=1e-12)
-        normal_t = convert_normals(normal_t, self.normal_frame)
+        normal_t = F.normalize(normal_t, dim=-1, eps=1e-12)  # OpenCV frame, the one the model renders in
         conf_t = torch.from_numpy(np.nan_to_num(confidence.astype(np.float32)))[..., None].clamp(0.0, 1.0)
         conf_t = torch.where(depth_t > 0, conf_t, torch.zeros_like(conf_t))  # invalid depth: no confidence
         return {"mvsa_depth": depth_t, "mvsa_normal": normal_t, "mvsa_confidence": conf_t}
@@ -242,9 +220,6 @@ class MVSADatamanagerConfig(FullImageDatamanagerConfig):
     _target: Type = field(default_factory=lambda: MVSADatamanager)
     mvsa_dir: Optional[Path] = None
     """Folder with the precomputed maps (depth/, normal/, confidence/); default: DATA/mvsa."""
-    require_maps: bool = True
-    """Refuse to train when a training view has no MVSA depth (set False automatically when the
-    model does not regularise, i.e. --pipeline.model.regularise False)."""
 
 
 class MVSADatamanager(FullImageDatamanager[MVSADataset]):
@@ -256,37 +231,44 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
     def maps_dir(self) -> Path:
         if self.config.mvsa_dir is not None:
             return Path(self.config.mvsa_dir)
-        return capture_root(Path(self.config.dataparser.data)) / "mvsa"
+        return MapsFolder.of_capture(capture_root(Path(self.config.dataparser.data))).root
 
-    @property
+    @cached_property
     def depth_scale(self) -> float:
         """Capture units -> nerfstudio units: the scale nerfstudio's dataparser applied to the poses."""
-        return float(self.train_dataparser_outputs.dataparser_scale) / _applied_scale(Path(self.config.dataparser.data))
+        from mvsa_splat.captures import load_capture
 
-    def _make_dataset(self, outputs: DataparserOutputs, require: bool) -> MVSADataset:
-        maps_dir = self.maps_dir
+        capture = load_capture(Path(self.config.dataparser.data), check_images=False)
+        return dataparser_map(capture, self.train_dataparser_outputs)[1]
+
+    def _make_dataset(self, outputs: DataparserOutputs) -> MVSADataset:
+        """A dataset that attaches the maps where they exist (not to distorted cameras: nerfstudio
+        undistorts and crops their images, so the maps would no longer line up)."""
+        attach = self.maps_dir.is_dir() and not cameras_distorted(outputs.cameras)
         return MVSADataset(
             dataparser_outputs=outputs,
             scale_factor=self.config.camera_res_scale_factor,
-            maps_dir=maps_dir if maps_dir.is_dir() or require else None,
-            depth_scale=self.depth_scale,
-            normal_frame=RENDER_NORMAL_FRAME,
-            require_maps=require,
+            maps_dir=self.maps_dir if attach else None,
+            depth_scale=self.depth_scale if attach else 1.0,  # no maps: no capture to read
         )
 
     def create_train_dataset(self) -> MVSADataset:
-        cameras = self.train_dataparser_outputs.cameras
-        distorted = cameras.distortion_params is not None and bool(torch.any(cameras.distortion_params != 0))
-        if distorted and self.config.require_maps:
-            # nerfstudio undistorts and crops such images itself; the maps would no longer line up
-            raise BadMVSAMapError(
-                f"{self.config.dataparser.data}: distorted cameras are not supported by mvsa-splatfacto yet; "
-                "undistort the capture to PINHOLE first (e.g. COLMAP image_undistorter), then run `mvsa_splat precompute`"
-            )
-        return self._make_dataset(self.train_dataparser_outputs, self.config.require_maps)
+        """The training dataset, its metadata saying which views have maps (MAPS_COVERAGE_KEY): the
+        model, which alone knows whether it needs them, checks that before training starts."""
+        dataset = self._make_dataset(self.train_dataparser_outputs)
+        folder = MapsFolder(self.maps_dir)
+        stems = [Path(name).stem for name in dataset.image_filenames]
+        dataset.metadata[MAPS_COVERAGE_KEY] = MapsCoverage(
+            folder=folder.root,
+            capture=Path(self.config.dataparser.data),
+            views=len(stems),
+            missing=tuple(folder.path("depth", stem) for stem in stems if not folder.has("depth", stem)),
+            distorted=cameras_distorted(self.train_dataparser_outputs.cameras),
+        )
+        return dataset
 
     def create_eval_dataset(self) -> MVSADataset:
-        return self._make_dataset(self.dataparser.get_dataparser_outputs(split=self.test_split), False)
+        return self._make_dataset(self.dataparser.get_dataparser_outputs(split=self.test_split))
 
     def _load_images(self, split: Literal["train", "eval"], cache_images_device: Literal["cpu", "gpu"]):
         # nerfstudio's "cpu" cache pins memory, which needs a CUDA driver; without one the training
@@ -311,13 +293,13 @@ def write_maps_from_ground_truth(
     half per pixel; normals get isotropic noise of about ``normal_noise_deg`` degrees per pixel;
     confidence is 1 where the true depth is valid. For tests and benchmarks.
     """
-    from mvsa_splat.captures.ground_truth import atomic_save_npy, atomic_write_text, read_ground_truth
+    from mvsa_splat.captures.ground_truth import read_ground_truth
 
     root = capture_root(Path(capture))
     truth = read_ground_truth(root)
     if truth is None or truth.depth_dir is None:
         raise FileNotFoundError(f"{root}/ground_truth.json not found; only synthetic captures (`mvsa_splat synth`) have ground truth")
-    out = Path(output) if output is not None else root / "mvsa"
+    maps = MapsFolder(Path(output)) if output is not None else MapsFolder.of_capture(root)
     rng = np.random.default_rng(seed)
     stems = sorted(p.stem for p in truth.depth_dir.glob("*.npy"))
     sigma = float(relative_noise) / np.sqrt(2.0)
@@ -334,9 +316,9 @@ def write_maps_from_ground_truth(
         noisy_normals = normals + jitter * valid[..., None]
         noisy_normals /= np.maximum(np.linalg.norm(noisy_normals, axis=-1, keepdims=True), 1e-12)
         noisy_normals = np.where(valid[..., None], noisy_normals, 0.0).astype(np.float32)
-        atomic_save_npy(out / "depth" / f"{stem}.npy", noisy_depth)
-        atomic_save_npy(out / "normal" / f"{stem}.npy", noisy_normals)
-        atomic_save_npy(out / "confidence" / f"{stem}.npy", valid.astype(np.float32))
+        maps.save_depth(stem, noisy_depth)
+        maps.save_normal(stem, noisy_normals, np.float32)
+        maps.save_confidence(stem, valid.astype(np.float32))
     index = {
         "model": "ground_truth",
         "relative_noise": relative_noise,
@@ -346,8 +328,8 @@ def write_maps_from_ground_truth(
         "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
         "normal_frame": "OpenCV camera frame, unit, facing the camera (n . p <= 0), 0 = invalid",
     }
-    atomic_write_text(out / "mvsa_index.json", json.dumps(index, indent=2))
-    return out
+    maps.write_index(index)
+    return maps.root
 
 
 def batch_maps(batch: Dict, device: Union[torch.device, str]) -> Optional[Dict[str, torch.Tensor]]:

@@ -6,12 +6,11 @@ the plugins, i.e. import this module again (a circular import under pytest).
 
 Plain Splatfacto on the same (CPU) rasteriser, for comparisons:
 ``ns-train mvsa-splatfacto --pipeline.model.regularise False ...`` turns every MVSA term off,
-renders exactly as Splatfacto and no longer requires precomputed maps.
+renders exactly as Splatfacto and needs no precomputed maps: the datamanager attaches maps where
+they exist, and the model alone decides whether it needs them (it refuses to start without).
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass
 
 from nerfstudio.configs.base_config import ViewerConfig
 from nerfstudio.data.dataparsers.nerfstudio_dataparser import NerfstudioDataParserConfig
@@ -23,18 +22,6 @@ from nerfstudio.plugins.types import MethodSpecification
 
 from mvsa_splat.splat.datamanager import MVSADatamanagerConfig
 from mvsa_splat.splat.model import MVSASplatfactoModelConfig
-
-
-@dataclass
-class MVSAPipelineConfig(VanillaPipelineConfig):
-    """VanillaPipeline whose datamanager requires the MVSA maps only when the model uses them."""
-
-    def __post_init__(self) -> None:
-        model = self.model
-        if isinstance(model, MVSASplatfactoModelConfig) and not model.regularise:
-            datamanager = self.datamanager
-            if isinstance(datamanager, MVSADatamanagerConfig):
-                datamanager.require_maps = False
 
 
 def _optimizers(bilateral_lr: float) -> dict:
@@ -69,7 +56,7 @@ def _trainer(method_name: str, model: MVSASplatfactoModelConfig, bilateral_lr: f
         steps_per_eval_all_images=1000,
         max_num_iterations=30000,
         mixed_precision=False,
-        pipeline=MVSAPipelineConfig(
+        pipeline=VanillaPipelineConfig(
             datamanager=MVSADatamanagerConfig(
                 dataparser=NerfstudioDataParserConfig(load_3D_points=True),
                 cache_images_type="uint8",

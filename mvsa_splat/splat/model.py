@@ -35,7 +35,15 @@ from mvsa_splat.raster import tiles
 from mvsa_splat.raster.project import sh_colors
 from mvsa_splat.raster.select import get_rasterization, gsplat_cuda_works
 from mvsa_splat.splat import losses
-from mvsa_splat.splat.datamanager import MAP_KEYS, batch_maps, downscale_maps, nearest_resize, resize_maps
+from mvsa_splat.splat.datamanager import (
+    MAP_KEYS,
+    MAPS_COVERAGE_KEY,
+    MissingMVSAMapsError,
+    batch_maps,
+    downscale_maps,
+    nearest_resize,
+    resize_maps,
+)
 
 
 def masked_area_mean(mask: torch.Tensor, factor: int) -> torch.Tensor:
@@ -87,6 +95,15 @@ def evaluate_sh(sh_degree: int, coeffs: torch.Tensor, means: torch.Tensor, viewm
         return torch.clamp_min(spherical_harmonics(sh_degree, means - campos, coeffs) + 0.5, 0.0)[None]
     every_one_visible = torch.ones(1, means.shape[0], dtype=torch.int32, device=means.device)  # [1, N]
     return sh_colors(sh_degree, coeffs, means, viewmat, every_one_visible)
+
+
+TERMS_KEY = "mvsa_terms"
+"""Key of a training render's outputs under which get_loss_dict keeps its raw regulariser values."""
+
+
+def as_metrics(terms: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """Raw regulariser values as metrics: ``mvsa/<term>``, detached (logged, never back-propagated)."""
+    return {f"mvsa/{name}": value.detach() for name, value in terms.items()}
 
 
 # ----------------------------------------------------------------------------- LPIPS offline
@@ -141,6 +158,7 @@ class MVSASplatfactoModel(SplatfactoModel):
     config: MVSASplatfactoModelConfig
 
     def populate_modules(self) -> None:
+        self._refuse_training_without_maps()
         seed = self.seed_points
         seed_colours = None
         if seed is not None and not self.config.random_init and seed[1].shape[0] > 0:
@@ -160,6 +178,15 @@ class MVSASplatfactoModel(SplatfactoModel):
         self._last_K: Optional[torch.Tensor] = None
         if self.config.rasterize_mode not in ("antialiased", "classic"):  # Splatfacto checks it at each render
             raise ValueError(f"--pipeline.model.rasterize-mode {self.config.rasterize_mode!r}: use 'classic' or 'antialiased'")
+
+    def _refuse_training_without_maps(self) -> None:
+        """Before training starts: the regularisers need maps for every training view, and the
+        datamanager says in the dataset metadata whether there are (a datamanager that does not say
+        is caught at the first batch without maps, in _priors_at_render_size)."""
+        coverage = self.kwargs.get("metadata", {}).get(MAPS_COVERAGE_KEY)
+        problem = coverage.problem() if self.config.regularise and coverage is not None else None
+        if problem is not None:
+            raise problem
 
     # --------------------------------------------------------------- rendering
 
@@ -289,9 +316,10 @@ class MVSASplatfactoModel(SplatfactoModel):
             return cache[key]
         maps = batch_maps(batch, self.device)
         if maps is None:
-            raise KeyError(
-                "mvsa-splatfacto: the batch has no MVSA maps (mvsa_depth); train with the mvsa-splatfacto "
-                "datamanager on a capture processed by `mvsa_splat precompute`, or pass --pipeline.model.regularise False"
+            raise MissingMVSAMapsError(
+                f"mvsa-splatfacto: training image {batch.get('image_idx')} has no MVSA maps (no mvsa_depth in the "
+                "batch); run `mvsa_splat precompute --data CAPTURE` and train with the mvsa-splatfacto datamanager, "
+                "or train plain Splatfacto with --pipeline.model.regularise False"
             )
         depth, normal, conf = maps["mvsa_depth"], maps["mvsa_normal"], maps["mvsa_confidence"]
         if factor > 1 and depth.shape[0] // factor == size[0] and depth.shape[1] // factor == size[1]:
@@ -348,21 +376,21 @@ class MVSASplatfactoModel(SplatfactoModel):
 
     def get_metrics_dict(self, outputs, batch) -> Dict[str, torch.Tensor]:
         metrics = super().get_metrics_dict(outputs, batch)
-        if self.training:
-            for name, value in self.regulariser_terms(outputs, batch).items():
-                metrics[f"mvsa/{name}"] = value
+        # nerfstudio calls this first and hands the dict to get_loss_dict, which adds the terms to it;
+        # called after get_loss_dict, this copies the terms that call computed for these outputs
+        metrics.update(as_metrics(outputs.get(TERMS_KEY, {})))
         return metrics
 
     def get_loss_dict(self, outputs, batch, metrics_dict=None) -> Dict[str, torch.Tensor]:
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
-        if not self.training or not self.config.regularise:
+        if not self.training:
             return loss_dict
-        cached = {k[len("mvsa/"):]: v for k, v in (metrics_dict or {}).items() if k.startswith("mvsa/")}
-        terms = cached if cached else self.regulariser_terms(outputs, batch)
-        for name, value in terms.items():
-            loss_dict[f"{name}_loss"] = self._term_weight(name) * value
-            if metrics_dict is not None:
-                metrics_dict[f"mvsa/{name}"] = value.detach()
+        if TERMS_KEY not in outputs:  # computed once per render, kept with it (nothing stale later)
+            outputs[TERMS_KEY] = self.regulariser_terms(outputs, batch)
+        terms: Dict[str, torch.Tensor] = outputs[TERMS_KEY]
+        loss_dict.update({f"{name}_loss": self._term_weight(name) * value for name, value in terms.items()})
+        if metrics_dict is not None:
+            metrics_dict.update(as_metrics(terms))
         return loss_dict
 
     # --------------------------------------------------------------- evaluation
