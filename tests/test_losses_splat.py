@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+import yaml
 
 from mvsa_splat.splat import losses
 from mvsa_splat.splat.datamanager import convert_normals, downscale_maps, masked_area_downscale, resize_maps
@@ -38,17 +39,119 @@ def _plane_depth(width: int, height: int, K: torch.Tensor, normal: torch.Tensor,
 # ----------------------------------------------------------------------------- defaults
 
 
-def test_defaults_are_read_from_the_yaml_file():
+@pytest.fixture
+def loss_defaults_file(tmp_path, monkeypatch):
+    """write(text) -> path: makes the configs/ lookup of splat_losses.yaml find ``text`` instead
+    of the repository's file (and forgets the cached defaults before and after)."""
+    import mvsa.config
+
+    real_lookup = mvsa.config.config_file
+    path = tmp_path / losses.LOSS_DEFAULTS_FILE
+
+    def write(text: str):
+        path.write_text(text, encoding="utf-8")
+        monkeypatch.setattr(mvsa.config, "config_file", lambda name: path if name == path.name else real_lookup(name))
+        losses.load_loss_defaults.cache_clear()
+        return path
+
+    yield write
+    monkeypatch.undo()
+    losses.load_loss_defaults.cache_clear()
+
+
+def _repository_loss_defaults() -> dict:
+    import mvsa.config
+
+    return yaml.safe_load(mvsa.config.config_file(losses.LOSS_DEFAULTS_FILE).read_text(encoding="utf-8"))
+
+
+def test_the_model_config_takes_its_defaults_from_the_yaml_file(loss_defaults_file):
     from mvsa_splat.splat.model import MVSASplatfactoModelConfig
 
-    defaults = losses.load_loss_defaults()
+    changed = _repository_loss_defaults()
+    edits = {
+        ("depth", "kind"): "scale_invariant", ("depth", "weight"): 0.75, ("depth", "edge_gamma"): 3.5,
+        ("normal", "ramp"): 7, ("depth_normal", "temperature"): 0.05, ("flatten", "start"): 30,
+        ("confidence", "threshold"): 0.4, ("confidence", "soft"): False,
+    }
+    for (term, key), value in edits.items():
+        assert changed[term][key] != value, "the edit must differ from the repository's value to show anything"
+        changed[term][key] = value
+    loss_defaults_file(yaml.safe_dump(changed))
+
     cfg = MVSASplatfactoModelConfig()
-    assert cfg.depth_loss == defaults["depth"]["kind"]
-    assert cfg.depth_weight == defaults["depth"]["weight"]
-    assert cfg.normal_weight == defaults["normal"]["weight"]
-    assert cfg.depth_normal_temperature == defaults["depth_normal"]["temperature"]
-    assert cfg.flatten_weight == defaults["flatten"]["weight"]
-    assert cfg.confidence_soft == defaults["confidence"]["soft"]
+    assert (cfg.depth.kind, cfg.depth.weight, cfg.depth.edge_gamma) == ("scale_invariant", 0.75, 3.5)
+    assert cfg.normal.ramp == 7 and cfg.depth_normal.temperature == 0.05 and cfg.flatten.start == 30
+    assert (cfg.confidence.threshold, cfg.confidence.soft) == (0.4, False)
+    # untouched values come through as well, and each config gets its own copy
+    assert cfg.normal.weight == changed["normal"]["weight"] and cfg.depth.ramp == changed["depth"]["ramp"]
+    cfg.depth.weight = 9.0
+    assert MVSASplatfactoModelConfig().depth.weight == 0.75
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda d: d["normal"].pop("ramp"), r"normal: unknown keys \[\], missing keys \['ramp'\]"),
+        (lambda d: d["depth"].update(kind="l2"), r"depth: kind must be one of \('l1', 'log_l1'"),
+        (lambda d: d["flatten"].update(weight="0.5"), r"flatten: weight must be a number, got '0.5'"),
+        (lambda d: d.update(flaten=d.pop("flatten")), r"unknown sections \['flaten'\], missing sections \['flatten'\]"),
+    ],
+    ids=["missing-key", "unknown-depth-kind", "quoted-number", "misspelt-section"],
+)
+def test_a_malformed_loss_defaults_file_is_named_with_what_is_wrong(loss_defaults_file, edit, message):
+    from mvsa.config import ConfigFileError
+
+    data = _repository_loss_defaults()
+    edit(data)
+    path = loss_defaults_file(yaml.safe_dump(data))
+    with pytest.raises(ConfigFileError, match=message) as caught:
+        losses.load_loss_defaults()
+    assert str(path) in str(caught.value) and "restore the file" in str(caught.value)
+
+
+def test_a_loss_defaults_file_that_is_not_yaml_is_named(loss_defaults_file):
+    from mvsa.config import ConfigFileError
+
+    path = loss_defaults_file("depth: {kind: l1\nnormal: [")
+    with pytest.raises(ConfigFileError, match="not valid YAML") as caught:
+        losses.load_loss_defaults()
+    assert str(path) in str(caught.value)
+
+
+def test_every_depth_loss_kind_of_the_literal_is_implemented():
+    """DEPTH_LOSS_KINDS is derived from the Literal that tyro offers as choices: each must run."""
+    target = torch.full((4, 5), 2.0)
+    flat_image = torch.full((4, 5, 3), 0.5)  # no edges: edge-aware weight 1
+    expected = {"l1": 1.0, "log_l1": math.log(2.0), "edge_aware_log_l1": math.log(2.0), "scale_invariant": 0.0}
+    assert set(losses.DEPTH_LOSS_KINDS) == set(expected)
+    for kind in losses.DEPTH_LOSS_KINDS:
+        value = losses.depth_loss(target * 1.5, target, torch.ones_like(target), kind, flat_image).item()
+        # scale_invariant is a sqrt of a variance: float32 rounding of ~1e-8 comes out as ~1e-4
+        assert value == pytest.approx(expected[kind], abs=1e-3 if kind == "scale_invariant" else 1e-6), kind
+    with pytest.raises(ValueError, match="unknown kind"):
+        losses.depth_loss(target, target, torch.ones_like(target), "l2")  # type: ignore[arg-type]
+
+
+def test_each_term_is_a_flag_of_its_own_and_the_saved_config_loads_back():
+    """tyro builds ``ns-train``'s flags from the config; nerfstudio saves config.yml with yaml.dump."""
+    import tyro
+
+    from mvsa_splat.splat.method_configs import mvsa_splatfacto
+    from mvsa_splat.splat.model import MVSASplatfactoModelConfig
+
+    cfg = tyro.cli(
+        tyro.conf.FlagConversionOff[MVSASplatfactoModelConfig],  # as ns-train: `--flag False`
+        args=["--depth.weight", "0.5", "--depth.kind", "log_l1", "--depth-normal.temperature", "0.3",
+              "--confidence.soft", "False", "--flatten.ramp", "12"],
+    )
+    assert (cfg.depth.weight, cfg.depth.kind, cfg.depth_normal.temperature) == (0.5, "log_l1", 0.3)
+    assert cfg.confidence.soft is False and cfg.flatten.ramp == 12
+    assert cfg.normal == MVSASplatfactoModelConfig().normal
+    saved = yaml.dump(mvsa_splatfacto.config)
+    loaded = yaml.load(saved, Loader=yaml.Loader)
+    assert loaded.pipeline.model.depth == mvsa_splatfacto.config.pipeline.model.depth
+    assert isinstance(loaded.pipeline.model.depth, losses.DepthTermConfig)
 
 
 def test_ramp_weight_warms_up_linearly():

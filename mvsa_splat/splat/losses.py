@@ -9,70 +9,108 @@ where the MVSA depth is invalid (sky, no match) and otherwise the MVSA confidenc
 :func:`prior_weight`). Normals are unit vectors in one camera frame, the same for both arguments
 (mvsa-splatfacto uses the OpenCV camera frame of gsplat's view matrices, facing the camera).
 
-The default weights and warm-ups live in ``configs/splat_losses.yaml`` (:func:`load_loss_defaults`).
+Each term's weight and warm-up (and form) is a small config class here (:class:`TermConfig` and
+kin), one field of the model config per term; their values are written only in
+``configs/splat_losses.yaml`` (:func:`load_loss_defaults`).
 """
 
 from __future__ import annotations
 
-import importlib.resources
+import dataclasses
+import typing
+from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
-from typing import Any, Literal
+from typing import Callable, Literal
 
 import torch
 import torch.nn.functional as F
-import yaml
+
+from mvsa.config import ConfigFileError, dataclass_from_mapping, read_config_file
 
 DepthLossKind = Literal["l1", "log_l1", "edge_aware_log_l1", "scale_invariant"]
-DEPTH_LOSS_KINDS: tuple[str, ...] = ("l1", "log_l1", "edge_aware_log_l1", "scale_invariant")
+DEPTH_LOSS_KINDS: tuple[str, ...] = typing.get_args(DepthLossKind)
 LOSS_DEFAULTS_FILE = "splat_losses.yaml"
 
 
-class LossConfigError(ValueError):
-    """The loss defaults file is missing or malformed."""
+# ----------------------------------------------------------------------------- configuration
 
 
-# ----------------------------------------------------------------------------- defaults
+@dataclass
+class TermConfig:
+    """Weight and warm-up of one regulariser term."""
+
+    weight: float
+    """Multiplier of the term in the training loss (0 = off)."""
+    start: int
+    """Training step at which the term switches on (off before it)."""
+    ramp: int
+    """Steps over which the weight then rises linearly from 0 to `weight` (0 = at once)."""
+
+    def weight_at(self, step: int) -> float:
+        """The term's weight at training step ``step`` (:func:`ramp_weight`)."""
+        return ramp_weight(step, self.weight, self.start, self.ramp)
 
 
-def _defaults_text() -> tuple[str, str]:
-    """(text, where) of the loss defaults: the installed `mvsa_configs` package, else the repo."""
-    try:
-        resource = importlib.resources.files("mvsa_configs") / LOSS_DEFAULTS_FILE
-        if resource.is_file():
-            return resource.read_text(encoding="utf-8"), str(resource)
-    except ModuleNotFoundError:
-        pass
-    path = Path(__file__).resolve().parents[1] / "configs" / LOSS_DEFAULTS_FILE
-    if not path.is_file():
-        raise LossConfigError(
-            f"{LOSS_DEFAULTS_FILE} not found (looked in the mvsa_configs package and {path}); "
-            "reinstall mvsa-splat (`pip install -e .`)"
-        )
-    return path.read_text(encoding="utf-8"), str(path)
+@dataclass
+class DepthTermConfig(TermConfig):
+    """The depth term: its weight, warm-up and form."""
+
+    kind: DepthLossKind
+    """l1: |d - d_mvsa| (the official MVSAnywhere regulariser); log_l1: log(1 + |d - d_mvsa|)
+    (DN-Splatter), gentler on outliers; edge_aware_log_l1: log_l1 down-weighted on image edges;
+    scale_invariant: std of log d - log d_mvsa (0 for any d = s d_mvsa)."""
+    edge_gamma: float
+    """edge_aware_log_l1 only: per-pixel weight exp(-edge_gamma |grad image|), image in [0, 1]."""
+
+
+@dataclass
+class DepthNormalTermConfig(TermConfig):
+    """The depth-normal term: its weight, warm-up and VCR-GauS weighting."""
+
+    temperature: float
+    """Per-pixel weight exp((cos(n_gaussian, n_mvsa) - 1) / temperature) (VCR-GauS, detached);
+    <= 0 disables the weighting."""
+
+
+@dataclass
+class ConfidenceConfig:
+    """Which pixels of the MVSA maps the image terms use, and how much each counts."""
+
+    threshold: float
+    """Ignore pixels whose MVSA confidence is below this."""
+    soft: bool
+    """Weight the remaining pixels by their MVSA confidence (else each counts 1)."""
+
+
+LOSS_TERM_CONFIGS: dict[str, type] = {
+    "depth": DepthTermConfig,
+    "normal": TermConfig,
+    "depth_normal": DepthNormalTermConfig,
+    "flatten": TermConfig,
+    "confidence": ConfidenceConfig,
+}
+"""The sections of configs/splat_losses.yaml and the config class each fills."""
 
 
 @lru_cache(maxsize=1)
-def load_loss_defaults() -> dict[str, dict[str, Any]]:
-    """The default weights / warm-ups of each term, from ``configs/splat_losses.yaml``."""
-    text, where = _defaults_text()
-    data = yaml.safe_load(text)
-    required = {
-        "depth": ("kind", "weight", "start", "ramp", "edge_gamma"),
-        "normal": ("weight", "start", "ramp"),
-        "depth_normal": ("weight", "start", "ramp", "temperature"),
-        "flatten": ("weight", "start", "ramp"),
-        "confidence": ("threshold", "soft"),
-    }
-    if not isinstance(data, dict):
-        raise LossConfigError(f"{where}: expected a mapping of loss terms, got {type(data).__name__}")
-    for term, keys in required.items():
-        missing = [k for k in keys if not isinstance(data.get(term), dict) or k not in data[term]]
-        if missing:
-            raise LossConfigError(f"{where}: term '{term}' lacks {missing}; restore the file from the repository")
-    if data["depth"]["kind"] not in DEPTH_LOSS_KINDS:
-        raise LossConfigError(f"{where}: depth.kind must be one of {DEPTH_LOSS_KINDS}, got {data['depth']['kind']!r}")
-    return data
+def load_loss_defaults() -> dict[str, TermConfig | ConfidenceConfig]:
+    """The default of each section of ``configs/splat_losses.yaml``; ConfigFileError naming the
+    file when a section or key is missing, unknown or of the wrong type."""
+    data, where = read_config_file(LOSS_DEFAULTS_FILE)
+    unknown, missing = sorted(set(data) - set(LOSS_TERM_CONFIGS)), sorted(set(LOSS_TERM_CONFIGS) - set(data))
+    if unknown or missing:
+        raise ConfigFileError(
+            f"{where}: unknown sections {unknown}, missing sections {missing} (the sections are "
+            f"{list(LOSS_TERM_CONFIGS)}); restore the file from the repository"
+        )
+    return {term: dataclass_from_mapping(cls, data[term], f"{where}: {term}") for term, cls in LOSS_TERM_CONFIGS.items()}
+
+
+def loss_default(term: str) -> Callable[[], TermConfig | ConfidenceConfig]:
+    """``default_factory`` of a model-config field: a fresh copy of ``term``'s defaults."""
+    if term not in LOSS_TERM_CONFIGS:
+        raise KeyError(f"no loss term {term!r} in {LOSS_DEFAULTS_FILE}; terms: {list(LOSS_TERM_CONFIGS)}")
+    return lambda: dataclasses.replace(load_loss_defaults()[term])
 
 
 def ramp_weight(step: int, weight: float, start: int, ramp: int) -> float:
