@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from mvsa.camera import flip_opencv_opengl
+
 from .capture import (
     CAMERA_MODELS,
     Capture,
@@ -24,12 +26,13 @@ from .capture import (
     Frame,
     check_pose,
     intrinsics_matrix,
-    opencv_to_opengl_c2w,
-    opengl_to_opencv_c2w,
 )
 from .ground_truth import atomic_write_text, read_ground_truth
 
 _DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+NERFSTUDIO_COLMAP_APPLIED_TRANSFORM = [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, -1, 0]]
+"""The ``applied_transform`` nerfstudio's dataparser assumes when a capture with ``colmap/sparse/0``
+has none (``NerfstudioDataParser._generate_dataparser_outputs``)."""
 _INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h")
 
 
@@ -144,7 +147,7 @@ def read_nerfstudio(path: Path, check_images: bool = True) -> Capture:
         if "transform_matrix" not in raw:
             raise CaptureError(f"{where}: no transform_matrix; add the OpenGL camera-to-world pose")
         c2w_gl = _as_4x4(raw["transform_matrix"], where)
-        world_T_cam = check_pose(opengl_to_opencv_c2w(c2w_gl), where)
+        world_T_cam = check_pose(flip_opencv_opengl(c2w_gl), where)
         width, height = int(values["w"]), int(values["h"])
         image_path = root / file_path
         check_image(image_path, width, height, where, check_images)
@@ -165,9 +168,13 @@ def read_nerfstudio(path: Path, check_images: bool = True) -> Capture:
     frames.sort(key=lambda frame: str(frame.image_path))
     check_unique_stems(frames, str(json_path))
 
-    applied_transform = None
+    applied_transform, assumed = None, False
     if "applied_transform" in meta:
         applied_transform = _as_4x4(meta["applied_transform"], f"{json_path} applied_transform")
+    elif (path / "colmap" / "sparse" / "0").exists():
+        # what nerfstudio's dataparser assumes for such a capture (the transform ns-process-data
+        # applied before it wrote the field); the same path test, so that we agree with it
+        applied_transform, assumed = _as_4x4(NERFSTUDIO_COLMAP_APPLIED_TRANSFORM, "nerfstudio's COLMAP default"), True
     ground_truth = read_ground_truth(root)
     return Capture(
         frames=frames,
@@ -178,7 +185,7 @@ def read_nerfstudio(path: Path, check_images: bool = True) -> Capture:
         metres_per_unit=None if ground_truth is None else ground_truth.info.get("metres_per_unit"),
         ply_path=root / meta["ply_file_path"] if meta.get("ply_file_path") else None,
         ground_truth=ground_truth,
-        metadata={"transforms_path": str(json_path)},
+        metadata={"transforms_path": str(json_path), "applied_transform_assumed": assumed},
     )
 
 
@@ -231,7 +238,7 @@ def write_nerfstudio_capture(
 
     frames = []
     for frame, intr in zip(capture.frames, intrinsics):
-        entry: dict[str, Any] = {"file_path": rel(frame.image_path), "transform_matrix": frame.opengl_c2w().tolist()}
+        entry: dict[str, Any] = {"file_path": rel(frame.image_path), "transform_matrix": flip_opencv_opengl(frame.world_T_cam).tolist()}
         if not shared:
             entry.update(intr)
         if frame.mask_path is not None:
@@ -255,4 +262,4 @@ def write_nerfstudio_capture(
     return json_path
 
 
-__all__ = ["read_nerfstudio", "write_nerfstudio_capture", "opencv_to_opengl_c2w"]
+__all__ = ["read_nerfstudio", "write_nerfstudio_capture"]

@@ -13,7 +13,6 @@ the paper's own meshing (TSDF, 4 cm voxels, 3.5 m max depth at metric scale, sca
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,8 +21,11 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from mvsa.geometry import opengl_to_opencv_pose
+from mvsa.camera import flip_opencv_opengl
+from mvsa_splat.captures.dataparser import dataparser_map
+from mvsa_splat.captures.selection import parse_every
 from mvsa_splat.meshing.fusion import DepthView, fuse_depths_tsdf, params_dict, poisson_from_depths, resolve_params, write_mesh
+from mvsa_splat.precompute.maps_folder import MapsFolder
 
 
 class MeshError(ValueError):
@@ -58,19 +60,12 @@ class MeshConfig:
     """Where to write the mesh (.ply). Default: beside the config (mesh_<method>.ply) or in the depths folder."""
 
 
-def parse_every(views: str) -> int:
-    """``every:K`` -> K, ``all`` -> 1."""
-    text = views.strip().lower()
-    if text == "all":
-        return 1
-    if text.startswith("every:"):
-        try:
-            every = int(text.split(":", 1)[1])
-        except ValueError:
-            every = 0
-        if every >= 1:
-            return every
-    raise MeshError(f"--views {views!r}: expected 'all' or 'every:K' with K >= 1")
+def views_stride(views: str) -> int:
+    """``--views``: ``every:K`` -> K, ``all`` -> 1."""
+    stride = parse_every(views, "--views", MeshError)
+    if stride is None:
+        raise MeshError(f"--views {views!r}: expected 'all' or 'every:K' with K >= 1")
+    return stride
 
 
 def capture_from_ns(
@@ -80,8 +75,9 @@ def capture_from_ns(
 ) -> np.ndarray:
     """world_T_cam (OpenCV, capture frame) of a nerfstudio camera.
 
-    nerfstudio's dataparser maps capture points as ``p_ns = s * (R p + t)`` (``transform = [R | t]``),
-    so ``p = R^T (p_ns / s - t)``; the rotation of a camera is left-multiplied by ``R``.
+    nerfstudio's dataparser maps capture points as ``p_ns = s * (R p + t)`` (``transform = [R | t]``,
+    ``s``: :func:`~mvsa_splat.captures.dataparser.dataparser_map`), so ``p = R^-1 (p_ns / s - t)``;
+    the rotation of a camera is left-multiplied by ``R``.
     """
     transform = np.eye(4)
     transform[:3, :] = np.asarray(dataparser_transform, dtype=np.float64)[:3, :]
@@ -89,33 +85,7 @@ def capture_from_ns(
     c2w[:3, :] = np.asarray(c2w_ns_opengl, dtype=np.float64)[:3, :]
     c2w[:3, 3] /= float(dataparser_scale)
     c2w_capture_opengl = np.linalg.inv(transform) @ c2w
-    return opengl_to_opencv_pose(c2w_capture_opengl)
-
-
-def file_frame_map(data: Path, dataparser_transform: np.ndarray, dataparser_scale: float) -> tuple[np.ndarray, float]:
-    """The dataparser map from the frame of the poses *in transforms.json* (the capture's frame).
-
-    nerfstudio reports ``dataparser_transform`` / ``dataparser_scale`` from the *original* data frame:
-    it composes the file's ``applied_transform`` (assumed for a ``colmap/sparse/0`` capture without
-    one, as nerfstudio does) and multiplies in ``applied_scale``. The poses in the file are already
-    in the applied frame, so both are taken out again here.
-    """
-    transform = np.eye(4)
-    transform[:3, :] = np.asarray(dataparser_transform, dtype=np.float64)[:3, :]
-    scale = float(dataparser_scale)
-    meta_path = data if data.suffix == ".json" else data / "transforms.json"
-    if not meta_path.is_file():
-        return transform[:3], scale
-    meta = json.loads(meta_path.read_text())
-    applied = meta.get("applied_transform")
-    if applied is None and (meta_path.parent / "colmap" / "sparse" / "0").exists():
-        applied = [[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, -1, 0]]
-    if applied is not None:
-        applied_4x4 = np.eye(4)
-        applied_4x4[:3, :] = np.asarray(applied, dtype=np.float64)[:3, :]
-        transform = transform @ np.linalg.inv(applied_4x4)
-    scale /= float(meta.get("applied_scale", 1.0))
-    return transform[:3], scale
+    return flip_opencv_opengl(c2w_capture_opengl)
 
 
 def _numpy_checkpoint_globals() -> list:
@@ -138,9 +108,11 @@ def _rendered_views(config_path: Path, every: int, min_alpha: float, info: dict)
             _, pipeline, checkpoint, step = eval_setup(config_path, test_mode="inference")
     except KeyError as err:
         raise MeshError(f"{config_path}: unknown method {err}; is the mvsa-splat plugin installed (pip install -e .)?") from err
+    from mvsa_splat.captures import load_capture
+
     outputs = pipeline.datamanager.train_dataparser_outputs
-    data = Path(pipeline.datamanager.config.dataparser.data)
-    transform, scale = file_frame_map(data, outputs.dataparser_transform.cpu().numpy(), float(outputs.dataparser_scale))
+    capture = load_capture(Path(pipeline.datamanager.config.dataparser.data), check_images=False)
+    transform, scale = dataparser_map(capture, outputs)
     info.update(
         checkpoint=str(checkpoint), step=int(step), dataparser_transform=transform.tolist(), dataparser_scale=scale,
         undone="poses mapped back with the inverse dataparser transform, depths divided by the dataparser scale",
@@ -167,12 +139,9 @@ def _capture_of(mvsa_dir: Path):
     """The capture a precompute folder belongs to (recorded in its index, else the parent folder)."""
     from mvsa_splat.captures import load_capture
 
-    index_path = mvsa_dir / "mvsa_index.json"
-    root = mvsa_dir.parent
-    if index_path.is_file():
-        recorded = json.loads(index_path.read_text()).get("capture")
-        if isinstance(recorded, str) and Path(recorded).exists():
-            root = Path(recorded)
+    index = MapsFolder(mvsa_dir).read_index() or {}
+    recorded = index.get("capture")
+    root = Path(recorded) if isinstance(recorded, str) and Path(recorded).exists() else mvsa_dir.parent
     return load_capture(root)
 
 
@@ -196,14 +165,14 @@ def _metres_per_unit_of_run(config_path: Path) -> float | None:
 def run(config: MeshConfig) -> Path:
     if (config.load_config is None) == (config.from_depths is None):
         raise MeshError("give exactly one of --load-config (a trained model) or --from-depths (CAPTURE/mvsa)")
-    every = parse_every(config.views)
+    every = views_stride(config.views)
     info: dict = {"method": config.method, "units": "capture units", "frame": "capture world frame"}
     metres_per_unit = config.metres_per_unit
     if config.from_depths is not None:
         from mvsa_splat.meshing.fusion import iter_precomputed_views
 
         mvsa_dir = config.from_depths
-        if not (mvsa_dir / "depth").is_dir():
+        if not MapsFolder(mvsa_dir).has_depth_folder():
             raise MeshError(f"{mvsa_dir}: no depth/ folder; run `mvsa_splat precompute --data CAPTURE` and pass CAPTURE/mvsa")
         capture = _capture_of(mvsa_dir)
         metres_per_unit = metres_per_unit if metres_per_unit is not None else capture.metres_per_unit
