@@ -110,11 +110,13 @@ def child(spec: dict) -> dict:
 def _accuracy(capture: Path, output: Path) -> dict:
     import numpy as np
 
-    index = json.loads((output / "mvsa_index.json").read_text())
+    from mvsa_splat.precompute.maps_folder import MapsFolder
+
+    maps = MapsFolder(output)
     errors, confident = [], []
-    for stem in index["frames"]:
-        depth = np.load(output / "depth" / f"{stem}.npy")
-        conf = np.load(output / "confidence" / f"{stem}.npy")
+    for stem in maps.read_index()["frames"]:
+        depth = maps.load_depth(stem)
+        conf = maps.load_confidence(stem, depth.shape)
         true = np.load(capture / "ground_truth" / "depth" / f"{stem}.npy")
         valid = (depth > 0) & (true > 0)
         rel = np.abs(depth - true)[valid] / true[valid]

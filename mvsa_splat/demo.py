@@ -26,6 +26,8 @@ from pathlib import Path
 
 import tyro
 
+from mvsa_splat.precompute.maps_folder import MapsFolder
+
 
 @dataclass
 class DemoConfig:
@@ -168,7 +170,7 @@ def run(config: DemoConfig) -> dict:
         )
     meshes["mvsa-fusion"] = out / "meshes" / "mvsa-fusion.ply"
     timings["mesh fusion"] = _step(
-        "mesh MVSA-depth fusion", mvsa + ["mesh", "--from-depths", str(capture / "mvsa"), "--max-depth", str(config.max_depth),
+        "mesh MVSA-depth fusion", mvsa + ["mesh", "--from-depths", str(MapsFolder.of_capture(capture).root), "--max-depth", str(config.max_depth),
                                     "--output", str(meshes["mvsa-fusion"])],
         meshes["mvsa-fusion"], config.fresh, logs,
     )

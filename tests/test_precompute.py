@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 import torch
 
+from mvsa.atomic_io import TMP_MARK, atomic_save_npy, atomic_write_json
 from mvsa_splat.precompute import maps_folder as pio
+from mvsa_splat.precompute.maps_folder import MapsFolder
 from mvsa_splat.precompute.confidence import ConsistencyThresholds, consistency_confidence, consistency_counts
 from mvsa_splat.precompute.feature_cache import FeatureCache
 from mvsa_splat.precompute.run import SelectionError, model_resolution, parse_frames
@@ -76,6 +78,39 @@ def test_parse_frames():
     assert parse_frames("7,f01,-1", stems) == [1, 7, 9]
     with pytest.raises(SelectionError, match="nor an image stem"):
         parse_frames("nope", stems)
+    for bad in ("every:0", "every:x"):  # the stride parser `mesh --views` shares, naming our flag
+        with pytest.raises(SelectionError, match=r"--frames .*K >= 1"):
+            parse_frames(bad, stems)
+
+
+def test_maps_folder_round_trip_and_clear_errors(tmp_path):
+    """The files MapsFolder writes keep the documented formats, and a map of the wrong shape or
+    type is refused naming the file."""
+    maps = MapsFolder(tmp_path / "mvsa")
+    depth = np.linspace(0.0, 2.0, 12, dtype=np.float64).reshape(3, 4)
+    maps.save_depth("a", depth)
+    maps.save_normal("a", np.tile(np.array([0.0, 0.0, -1.0]), (3, 4, 1)))
+    maps.save_confidence("a", np.full((3, 4), 0.5))
+    assert np.load(tmp_path / "mvsa" / "depth" / "a.npy").dtype == np.float32
+    assert np.load(tmp_path / "mvsa" / "normal" / "a.npy").dtype == np.float16
+    assert np.load(tmp_path / "mvsa" / "confidence" / "a.npy").dtype == np.float32
+    np.testing.assert_allclose(maps.load_depth("a"), depth, rtol=1e-7)  # float32 of the float64 input
+    assert maps.load_normal("a", (3, 4)).dtype == np.float32 and maps.load_confidence("a", (3, 4))[0, 0] == 0.5
+    assert maps.load_normal("b", (3, 4)) is None and maps.stems() == ["a"]
+    with pytest.raises(pio.MapFileError, match=r"confidence/a\.npy: confidence must be \[5, 4\]"):
+        maps.load_confidence("a", (5, 4))
+    np.save(tmp_path / "mvsa" / "depth" / "c.npy", np.zeros((2, 3, 4), np.float32))
+    with pytest.raises(pio.MapFileError, match=r"depth/c\.npy: depth must be \[H, W\]"):
+        maps.load_depth("c")
+    np.save(tmp_path / "mvsa" / "depth" / "d.npy", np.zeros((2, 3), np.int32))
+    with pytest.raises(pio.MapFileError, match=r"depth/d\.npy: expected floating-point"):
+        maps.load_depth("d")
+    (tmp_path / "mvsa" / "depth" / "e.npy").write_bytes(b"not a numpy file")
+    with pytest.raises(pio.MapFileError, match=r"depth/e\.npy: not a readable"):
+        maps.load_depth("e")
+    maps.write_index({"frames": {}})
+    maps.clear()
+    assert maps.stems() == [] and maps.read_index() is None
 
 
 def test_feature_cache_is_bounded_lru():
@@ -160,14 +195,14 @@ def _scaled(pose, s):
 
 def test_atomic_writes_leave_no_temporaries(tmp_path):
     path = tmp_path / "depth" / "a.npy"
-    pio.atomic_save_npy(path, np.arange(6, dtype=np.float32).reshape(2, 3))
-    pio.atomic_write_json(tmp_path / "x.json", {"a": 1})
+    atomic_save_npy(path, np.arange(6, dtype=np.float32).reshape(2, 3))
+    atomic_write_json(tmp_path / "x.json", {"a": 1})
     assert np.load(path).tolist() == [[0, 1, 2], [3, 4, 5]]
     assert json.loads((tmp_path / "x.json").read_text()) == {"a": 1}
-    assert not [p for p in tmp_path.rglob("*") if pio.TMP_MARK in p.name]
-    stale = tmp_path / "depth" / f".b.npy{pio.TMP_MARK}123"
+    assert not [p for p in tmp_path.rglob("*") if TMP_MARK in p.name]
+    stale = tmp_path / "depth" / f".b.npy{TMP_MARK}123"
     stale.write_bytes(b"partial")
-    assert pio.remove_stale_temporaries(tmp_path) == 1 and not stale.exists()
+    assert MapsFolder(tmp_path).remove_stale_temporaries() == 1 and not stale.exists()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -207,7 +242,7 @@ def room_run(room):
 
 
 def _maps(output: Path, stem: str) -> dict[str, np.ndarray]:
-    return {kind: np.load(pio.map_path(output, kind, stem)) for kind in ("depth", "normal", "confidence")}
+    return {kind: np.load(MapsFolder(output).path(kind, stem)) for kind in ("depth", "normal", "confidence")}
 
 
 def test_planesweep_room_depth_normals_confidence(room, room_run):
@@ -269,7 +304,7 @@ def test_index_records_settings_sources_ranges_and_conventions(room, room_run):
     assert not (output / pio.SHARD_DIR).exists() or not list((output / pio.SHARD_DIR).glob("*.json"))
     import cv2
 
-    preview = cv2.imread(str(pio.map_path(output, "preview", "frame_00005")))
+    preview = cv2.imread(str(MapsFolder(output).path("preview", "frame_00005")))
     assert preview.shape[0] == 120 and preview.shape[1] == 4 * 160  # four panels, at most 256 wide each
 
 
@@ -321,14 +356,14 @@ def test_scaled_poses_scale_depths(room, room_run, tmp_path):
     index37 = json.loads((scaled / "mvsa" / pio.INDEX_NAME).read_text())
     for stem, entry in index["frames"].items():
         assert index37["frames"][stem]["sources"] == entry["sources"]  # scale-free selection
-        depth = np.load(pio.map_path(output, "depth", stem))
-        depth37 = np.load(pio.map_path(scaled / "mvsa", "depth", stem))
+        depth = np.load(MapsFolder(output).path("depth", stem))
+        depth37 = np.load(MapsFolder(scaled / "mvsa").path("depth", stem))
         both = (depth > 0) & (depth37 > 0)
         ratio = depth37[both] / depth[both] / 37.0
         assert abs(np.median(ratio) - 1) < 0.01
         assert (np.abs(ratio - 1) < 0.01).mean() > 0.95
-        conf = np.load(pio.map_path(output, "confidence", stem))
-        conf37 = np.load(pio.map_path(scaled / "mvsa", "confidence", stem))
+        conf = np.load(MapsFolder(output).path("confidence", stem))
+        conf37 = np.load(MapsFolder(scaled / "mvsa").path("confidence", stem))
         assert (conf == conf37).mean() > 0.95
 
 
@@ -366,7 +401,7 @@ def test_two_process_torchrun_matches_one_process(room, room_run, tmp_path):
         assert index["frames"][stem]["sources"] == entry["sources"]
         assert index["frames"][stem]["confidence_sources"] == entry["confidence_sources"]
         for kind, maps in _maps(output, stem).items():
-            other = np.load(pio.map_path(out2, kind, stem))
+            other = np.load(MapsFolder(out2).path(kind, stem))
             np.testing.assert_allclose(other.astype(np.float32), maps.astype(np.float32), rtol=1e-4, atol=1e-3)
 
 
@@ -375,7 +410,7 @@ def test_killed_run_leaves_no_partial_file_and_resumes(room, tmp_path):
     output = tmp_path / "killed"
     proc = _run_cli(["-m", "mvsa_splat", "precompute", "--data", str(room), "--output", str(output), *FAST,
                      "--frames", "0:8"])
-    shard = pio.shard_path(output, 0)
+    shard = MapsFolder(output).shard_path(0)
     deadline = time.time() + 300
     while proc.poll() is None and time.time() < deadline:
         if shard.exists() and json.loads(shard.read_text())["frames"]:
@@ -390,7 +425,7 @@ def test_killed_run_leaves_no_partial_file_and_resumes(room, tmp_path):
             assert np.load(path).shape[:2] == (120, 160)  # every final name holds a complete file
     summary = _precompute("--data", room, "--output", output, *FAST, "--frames", "0:8")
     assert summary.depth_skipped == len(recorded) and summary.depth_computed == 8 - len(recorded)
-    assert not [p for p in output.rglob("*") if pio.TMP_MARK in p.name]
+    assert not [p for p in output.rglob("*") if TMP_MARK in p.name]
     index = json.loads((output / pio.INDEX_NAME).read_text())
     assert len(index["frames"]) == 8 and all(e["status"] == "done" for e in index["frames"].values())
 
@@ -439,7 +474,7 @@ def test_hero_with_parity_weights_end_to_end(tmp_path):
             maps = _maps(output, stem)
             assert maps["depth"].shape == (96, 128) and maps["normal"].shape == (96, 128, 3)
             assert maps["confidence"].shape == (96, 128)
-            assert pio.map_path(output, "preview", stem).is_file()
+            assert MapsFolder(output).path("preview", stem).is_file()
             assert entry["status"] == "done" and len(entry["sources"]) == 2
             (lo1, hi1), (lo2, hi2) = entry["depth_ranges"]
             assert 0 < lo1 <= lo2 < hi2 <= hi1
@@ -457,7 +492,7 @@ def test_ctrl_c_keeps_finished_frames_and_saves_the_index(room, tmp_path):
     output = tmp_path / "interrupted"
     proc = _run_cli(["-m", "mvsa_splat", "precompute", "--data", str(room), "--output", str(output), *FAST,
                      "--frames", "0:8"])
-    shard = pio.shard_path(output, 0)
+    shard = MapsFolder(output).shard_path(0)
     deadline = time.time() + 300
     while proc.poll() is None and time.time() < deadline:
         if shard.exists() and json.loads(shard.read_text())["frames"]:
@@ -491,7 +526,7 @@ def test_distorted_capture_records_the_undistorted_K(room, tmp_path):
     np.testing.assert_allclose(entry["K"], undistorted_K(frame), rtol=1e-9)
     assert not np.allclose(entry["K"], frame.K)
     assert "undistorted K" in index["conventions"]["K"]
-    assert np.load(pio.map_path(distorted / "mvsa", "depth", frame.stem)).shape == (120, 160)
+    assert np.load(MapsFolder(distorted / "mvsa").path("depth", frame.stem)).shape == (120, 160)
 
 
 def _worker_pid(parent: int, rank: int) -> int | None:
@@ -514,7 +549,7 @@ def test_restart_after_a_killed_rank_redoes_only_unfinished_frames(room, tmp_pat
     args = ["-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvsa_splat",
             "precompute", "--data", str(room), "--output", str(output), *FAST, "--frames", "0:8"]
     proc = _run_cli(args)
-    shard1 = pio.shard_path(output, 1)
+    shard1 = MapsFolder(output).shard_path(1)
     deadline = time.time() + 300
     while proc.poll() is None and time.time() < deadline:
         if shard1.exists() and json.loads(shard1.read_text())["frames"]:
@@ -525,8 +560,8 @@ def test_restart_after_a_killed_rank_redoes_only_unfinished_frames(room, tmp_pat
     os.kill(victim, signal.SIGKILL)
     proc.communicate(timeout=120)
     assert proc.returncode != 0
-    finished = {stem: pio.map_path(output, "depth", stem).stat().st_mtime_ns
-                for _, index in pio.read_all_indices(output) for stem in index["frames"]}
+    finished = {stem: MapsFolder(output).path("depth", stem).stat().st_mtime_ns
+                for _, index in MapsFolder(output).read_all_indices() for stem in index["frames"]}
     assert 1 <= len(finished) < 8 and not (output / pio.INDEX_NAME).exists()
     proc = _run_cli(args)
     log, _ = proc.communicate(timeout=600)
@@ -534,4 +569,4 @@ def test_restart_after_a_killed_rank_redoes_only_unfinished_frames(room, tmp_pat
     index = json.loads((output / pio.INDEX_NAME).read_text())
     assert len(index["frames"]) == 8 and all(e["status"] == "done" for e in index["frames"].values())
     for stem, mtime in finished.items():  # finished frames were not computed again
-        assert pio.map_path(output, "depth", stem).stat().st_mtime_ns == mtime
+        assert MapsFolder(output).path("depth", stem).stat().st_mtime_ns == mtime

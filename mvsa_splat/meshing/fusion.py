@@ -30,6 +30,7 @@ import numpy as np
 import open3d as o3d
 
 from mvsa.atomic_io import atomic_path, atomic_write_json
+from mvsa.camera import intrinsics_half_to_opencv, pixel_centre, rays_through, resize_intrinsics
 
 PAPER_VOXEL_M = 0.04
 PAPER_MAX_DEPTH_M = 3.5
@@ -151,7 +152,8 @@ def o3d_intrinsic(K: np.ndarray, width: int, height: int) -> o3d.camera.PinholeC
     K = np.asarray(K, dtype=np.float64)
     if abs(K[0, 1]) > 1e-9 * max(abs(K[0, 0]), 1.0):
         raise FusionError("intrinsics with skew are not supported by Open3D's TSDF integration")
-    return o3d.camera.PinholeCameraIntrinsic(int(width), int(height), K[0, 0], K[1, 1], K[0, 2] - 0.5, K[1, 2] - 0.5)
+    K_o3d = intrinsics_half_to_opencv(K)
+    return o3d.camera.PinholeCameraIntrinsic(int(width), int(height), K_o3d[0, 0], K_o3d[1, 1], K_o3d[0, 2], K_o3d[1, 2])
 
 
 def _colour_for(view: DepthView, height: int, width: int) -> np.ndarray:
@@ -248,7 +250,7 @@ def view_points(view: DepthView, max_depth: float, max_points: int, rng: np.rand
         keep = rng.choice(len(v), max_points, replace=False)
         v, u = v[keep], u[keep]
     z = depth[v, u].astype(np.float64)
-    rays = np.stack([u + 0.5, v + 0.5, np.ones_like(z)], axis=1) @ np.linalg.inv(K).T  # [n, 3], z = 1
+    rays = rays_through(pixel_centre(u, v), K)  # [n, 3], z = 1
     pose = np.asarray(view.world_T_cam, dtype=np.float64)
     points = (rays * z[:, None]) @ pose[:3, :3].T + pose[:3, 3]
     world_normals = normals[v, u].astype(np.float64) @ pose[:3, :3].T
@@ -336,12 +338,6 @@ def params_dict(params: FusionParams) -> dict:
     return asdict(params)
 
 
-def scaled_K(K: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]) -> np.ndarray:
-    """K (+0.5 convention) of an image resized from (width, height) ``from_size`` to ``to_size``."""
-    sx, sy = to_size[0] / from_size[0], to_size[1] / from_size[1]
-    return np.diag([sx, sy, 1.0]) @ np.asarray(K, dtype=np.float64)
-
-
 def iter_precomputed_views(
     capture,
     mvsa_dir: str | Path | None = None,
@@ -361,33 +357,31 @@ def iter_precomputed_views(
 
     from mvsa_splat.captures import load_capture
     from mvsa_splat.captures.undistort import undistort_frame, undistorted_K
+    from mvsa_splat.precompute.maps_folder import MapsFolder
 
     if not hasattr(capture, "frames"):
         capture = load_capture(Path(capture))
-    root = Path(mvsa_dir) if mvsa_dir is not None else Path(capture.root) / "mvsa"
-    if not (root / "depth").is_dir():
-        raise FusionError(f"{root / 'depth'}: no precomputed depths; run `mvsa_splat precompute --data {capture.root}` first")
+    if int(every) < 1:
+        raise FusionError(f"every={every}: the frame stride must be >= 1 (every:K with K >= 1)")
+    maps = MapsFolder(Path(mvsa_dir)) if mvsa_dir is not None else MapsFolder.of_capture(capture.root)
+    if not maps.has_depth_folder():
+        raise FusionError(f"{maps.root / 'depth'}: no precomputed depths; run `mvsa_splat precompute --data {capture.root}` first")
     found = 0
-    for frame in capture.frames[:: max(int(every), 1)]:
-        depth_path = root / "depth" / f"{frame.stem}.npy"
-        if not depth_path.is_file():
+    for frame in capture.frames[:: int(every)]:
+        if not maps.has("depth", frame.stem):
             continue
-        depth = np.load(depth_path).astype(np.float32)
-        if depth.ndim != 2:
-            raise FusionError(f"{depth_path}: depth must be [H, W], got shape {depth.shape}")
-        confidence_path = root / "confidence" / f"{frame.stem}.npy"
-        if min_confidence > 0 and confidence_path.is_file():
-            confidence = np.load(confidence_path)
-            if confidence.shape == depth.shape:
-                depth = np.where(confidence >= min_confidence, depth, 0.0).astype(np.float32)
+        depth = maps.load_depth(frame.stem)  # [H, W]
+        confidence = maps.load_confidence(frame.stem, depth.shape) if min_confidence > 0 else None
+        if confidence is not None:
+            depth = np.where(confidence >= min_confidence, depth, 0.0).astype(np.float32)
         image = None
         if with_images:
             bgr = cv2.imread(str(frame.image_path), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise FusionError(f"{frame.image_path}: cannot read the image")
             image, _ = undistort_frame(frame, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
-        K = scaled_K(undistorted_K(frame), (frame.width, frame.height), (depth.shape[1], depth.shape[0]))
+        K = resize_intrinsics(undistorted_K(frame), (frame.height, frame.width), depth.shape)
         found += 1
         yield DepthView(depth, K, frame.world_T_cam, image, frame.stem)
     if found == 0:
-        raise FusionError(f"{root / 'depth'}: no depth file matches a frame of the capture {capture.root}")
+        raise FusionError(f"{maps.root / 'depth'}: no depth file matches a frame of the capture {capture.root}")

@@ -11,9 +11,10 @@ import time
 import numpy as np
 import torch
 
+from mvsa.camera import resize_intrinsics
 from mvsa_splat.precompute import maps_folder as pio
 from mvsa_splat.precompute.confidence import ConsistencyThresholds, consistency_confidence
-from mvsa_splat.precompute.estimator import FrameLoader, read_frame_image, scale_K, upsample_depth
+from mvsa_splat.precompute.estimator import FrameLoader, read_frame_image, upsample_depth
 
 
 def progress_bar(enabled: bool):
@@ -91,7 +92,7 @@ def phase_depth(ctx, mine: list[int]) -> tuple[int, int]:
         entry = known.get(stem)
         if (entry and pio.STATUS_ORDER.get(entry.get("status"), 0) >= 1
                 and entry.get("source_indices") == list(ctx.sources[index])
-                and pio.frame_files_exist(ctx.output, stem, "depth")):
+                and ctx.maps.frame_files_exist(stem, "depth")):
             ctx.entries[stem] = entry
             skipped += 1
         else:
@@ -124,13 +125,12 @@ def _write_depth(ctx, index: int, prediction, loader: FrameLoader, predict_s: fl
     K = loader.full_K[index]
     width, height = loader.full_wh[index]
     depth = upsample_depth(prediction.depth.float(), (height, width))  # [H, W]
-    model_h, model_w = prediction.depth.shape
-    model_K = scale_K(K, (width, height), (model_w, model_h))
+    model_K = resize_intrinsics(K, (height, width), tuple(prediction.depth.shape))
     normals = camera_normals(prediction.depth, model_K, ctx.config.normal_smoothing, (height, width))
     normals = torch.where(depth[..., None] > 0, normals, torch.zeros_like(normals))  # [H, W, 3]
     normal_dtype = np.float16 if ctx.config.normal_dtype == "float16" else np.float32
-    pio.atomic_save_npy(pio.map_path(ctx.output, "depth", stem), depth.numpy().astype(np.float32))
-    pio.atomic_save_npy(pio.map_path(ctx.output, "normal", stem), normals.numpy().astype(normal_dtype))
+    ctx.maps.save_depth(stem, depth.numpy())
+    ctx.maps.save_normal(stem, normals.numpy(), normal_dtype)
     valid = depth > 0
     entry = _frame_record(ctx, index)
     entry.update(
@@ -151,7 +151,7 @@ def phase_confidence(ctx, mine: list[int]) -> tuple[int, int]:
     """Confidence + preview for this rank's frames (all depths exist now); returns (computed, skipped)."""
     known = ctx.known_entries()
     available = {stem for stem, e in known.items()
-                 if pio.STATUS_ORDER.get(e.get("status"), 0) >= 1 and pio.frame_files_exist(ctx.output, stem, "depth")}
+                 if pio.STATUS_ORDER.get(e.get("status"), 0) >= 1 and ctx.maps.frame_files_exist(stem, "depth")}
     todo, skipped = [], 0
     for index in mine:
         stem = ctx.stems[index]
@@ -160,7 +160,7 @@ def phase_confidence(ctx, mine: list[int]) -> tuple[int, int]:
             raise RuntimeError(f"frame {stem}: no depth after the first phase (see the errors above)")
         checked = [ctx.stems[s] for s in ctx.sources[index] if ctx.stems[s] in available]
         if (entry.get("status") == "done" and entry.get("confidence_sources") == checked
-                and pio.frame_files_exist(ctx.output, stem, "done")):
+                and ctx.maps.frame_files_exist(stem, "done")):
             ctx.entries[stem] = entry
             skipped += 1
         else:
@@ -186,11 +186,10 @@ def phase_confidence(ctx, mine: list[int]) -> tuple[int, int]:
                 thresholds,
             )
             confidence = torch.where(depth > 0, confidence, torch.zeros_like(confidence)).numpy()
-            normals = np.load(pio.map_path(ctx.output, "normal", stem))
+            normals = ctx.maps.load_normal(stem, tuple(depth.shape))  # [H, W, 3], present: frame_files_exist
             image, _ = read_frame_image(ctx.capture, index)
-            pio.atomic_save_npy(pio.map_path(ctx.output, "confidence", stem), confidence.astype(np.float32))
-            jpeg = pio.preview_jpeg(image, depth.numpy(), normals, confidence, ctx.config.preview_width)
-            pio.atomic_write_bytes(pio.map_path(ctx.output, "preview", stem), jpeg)
+            ctx.maps.save_confidence(stem, confidence)
+            ctx.maps.save_preview(stem, pio.preview_jpeg(image, depth.numpy(), normals, confidence, ctx.config.preview_width))
             entry.update(
                 status="done",
                 updated=pio.now(),
@@ -207,6 +206,6 @@ def phase_confidence(ctx, mine: list[int]) -> tuple[int, int]:
 
 def _cached_depth(ctx, stem: str) -> torch.Tensor:
     def load():
-        return torch.from_numpy(np.load(pio.map_path(ctx.output, "depth", stem)))
+        return torch.from_numpy(ctx.maps.load_depth(stem))
 
     return ctx.cache.get_or_compute(("depth", stem), load)

@@ -32,6 +32,7 @@ import torch
 import tyro
 
 from mvsa_splat import __version__
+from mvsa_splat.captures.selection import parse_every
 from mvsa_splat.precompute import distributed as dist_utils
 from mvsa_splat.precompute import maps_folder as pio
 from mvsa_splat.precompute.confidence import ConsistencyThresholds
@@ -170,10 +171,9 @@ def parse_frames(selection: str, stems: list[str]) -> list[int]:
     n = len(stems)
     text = selection.strip()
     try:
-        if text in ("", "all"):
-            return list(range(n))
-        if text.startswith("every:"):
-            return list(range(0, n, int(text.split(":", 1)[1])))
+        stride = 1 if text == "" else parse_every(text, "--frames", SelectionError)
+        if stride is not None:
+            return list(range(0, n, stride))
         if ":" in text:
             parts = [int(p) if p else None for p in text.split(":")]
             return list(range(n))[slice(*parts)]
@@ -243,7 +243,7 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
             raise PrecomputeInputError(f"{config.data}: precompute needs at least 2 posed frames, found {len(frames)}")
         poses = np.stack([np.asarray(f.world_T_cam, dtype=np.float64) for f in frames])  # [N, 4, 4]
         selected = parse_frames(config.frames, stems)
-        output = output_dir(config)
+        maps = output_folder(config)
         max_pixels = budget_pixels(config, frames[0])
         resolution_hw = model_resolution((frames[0].width, frames[0].height), budget_text(config), max_pixels,
                                          config.keep_aspect)
@@ -253,13 +253,13 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
                                     config.sky_threshold, cache, model, model_info)
         settings = _settings(config, estimator, resolution_hw, poses, frames, stems)
         digest = settings_hash(settings)
-        _check_settings(output, settings, digest, config.overwrite, rank)
+        _check_settings(maps, settings, digest, config.overwrite, rank)
         thresholds = ConsistencyThresholds(config.confidence_rel_depth, config.confidence_reproj_px)
-        ctx = RunContext(config, capture, frames, stems, poses, output, estimator, cache, rank, digest,
+        ctx = RunContext(config, capture, frames, stems, poses, maps, estimator, cache, rank, digest,
                          _header(config, settings, digest, estimator, max_pixels), select_all(poses, selected, config.num_sources),
                          thresholds)
         mine = dist_utils.shard(selected, rank)
-        summary = PrecomputeSummary(output=output, index_path=output / pio.INDEX_NAME, frames=len(selected))
+        summary = PrecomputeSummary(output=maps.root, index_path=maps.index_path, frames=len(selected))
         try:
             t0, c0 = time.perf_counter(), time.process_time()
             summary.depth_computed, summary.depth_skipped = phase_depth(ctx, mine)
@@ -299,13 +299,14 @@ def budget_pixels(config: PrecomputeConfig, frame) -> int | None:
     return min(width * height, frame.width * frame.height)
 
 
-def output_dir(config: PrecomputeConfig) -> Path:
+def output_folder(config: PrecomputeConfig) -> pio.MapsFolder:
+    """--output, or the capture's default maps folder."""
     if config.output is not None:
         if Path(config.output).suffix == ".json":
             raise SelectionError(f"--output {config.output}: expected a folder")
-        return Path(config.output)
+        return pio.MapsFolder(Path(config.output))
     data = Path(config.data)
-    return (data.parent if data.is_file() else data) / "mvsa"
+    return pio.MapsFolder.of_capture(data.parent if data.is_file() else data)
 
 
 def select_all(poses: np.ndarray, selected: list[int], num_sources: int) -> dict[int, list[int]]:
@@ -354,11 +355,11 @@ def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator, ma
     }
 
 
-def _check_settings(output: Path, settings: dict, digest: str, overwrite: bool, rank) -> None:
+def _check_settings(maps: pio.MapsFolder, settings: dict, digest: str, overwrite: bool, rank) -> None:
     """Refuse results made with other settings unless --overwrite (which clears them, on rank 0)."""
     problem = None
     if not overwrite:
-        for path, index in pio.read_all_indices(output):
+        for path, index in maps.read_all_indices():
             if index.get("settings_hash") != digest:
                 changes = pio.changed_settings(index.get("settings", {}), settings)
                 problem = (f"{path} was made with other settings ({'; '.join(changes) or 'unknown'}); "
@@ -369,10 +370,10 @@ def _check_settings(output: Path, settings: dict, digest: str, overwrite: bool, 
     if overwrite:
         dist_utils.barrier(rank)
         if rank.is_main:
-            pio.clear_outputs(output)
+            maps.clear()
         dist_utils.barrier(rank)
     if rank.is_main:
-        pio.remove_stale_temporaries(output)
+        maps.remove_stale_temporaries()
     dist_utils.barrier(rank)
 
 
@@ -383,7 +384,7 @@ class RunContext:
     frames: list
     stems: list[str]
     poses: np.ndarray
-    output: Path
+    maps: pio.MapsFolder
     estimator: object
     cache: FeatureCache
     rank: dist_utils.RankInfo
@@ -395,14 +396,14 @@ class RunContext:
 
     def known_entries(self) -> dict[str, dict]:
         """Every entry with our settings in the merged index and all shard indices."""
-        indices = [content for _, content in pio.read_all_indices(self.output)]
+        indices = [content for _, content in self.maps.read_all_indices()]
         merged = pio.merge_frame_entries(indices, self.settings_hash)
         merged.update(pio.merge_frame_entries([{"frames": self.entries}], self.settings_hash))
         return merged
 
     def save_shard(self) -> None:
         shard = dict(self.header, rank=self.rank.rank, world_size=self.rank.world_size, frames=self.entries)
-        pio.atomic_write_json(pio.shard_path(self.output, self.rank.rank), shard, compact=True)  # after every frame
+        self.maps.write_shard(self.rank.rank, shard)  # after every frame
 
     def write_merged_index(self, summary: PrecomputeSummary, interrupted: bool = False) -> None:
         entries = self.known_entries()
@@ -416,10 +417,9 @@ class RunContext:
             "frames_done": done,
             "summary": {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(summary).items()},
         })
-        pio.atomic_write_json(self.output / pio.INDEX_NAME, index)
+        self.maps.write_index(index)
         if not interrupted:
-            for path in (self.output / pio.SHARD_DIR).glob("rank-*.json"):
-                path.unlink(missing_ok=True)
+            self.maps.remove_shards()
 
 
 def _input_errors() -> tuple[type[BaseException], ...]:
@@ -431,7 +431,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from mvsa_splat.captures import CaptureError
     from mvsa_splat.precompute.estimator import FrameImageError
 
-    return (PrecomputeInputError, pio.IndexFileError, CheckpointError, SourceSelectionError,
+    return (PrecomputeInputError, pio.IndexFileError, pio.MapFileError, CheckpointError, SourceSelectionError,
             MVSAInputError, PlaneSweepInputError, CaptureError, FrameImageError)
 
 
