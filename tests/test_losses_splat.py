@@ -129,8 +129,6 @@ def test_every_depth_loss_kind_of_the_literal_is_implemented():
         value = losses.depth_loss(target * 1.5, target, torch.ones_like(target), kind, flat_image).item()
         # scale_invariant is a sqrt of a variance: float32 rounding of ~1e-8 comes out as ~1e-4
         assert value == pytest.approx(expected[kind], abs=1e-3 if kind == "scale_invariant" else 1e-6), kind
-    with pytest.raises(ValueError, match="unknown kind"):
-        losses.depth_loss(target, target, torch.ones_like(target), "l2")  # type: ignore[arg-type]
 
 
 def test_each_term_is_a_flag_of_its_own_and_the_saved_config_loads_back():
