@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mvsa.camera import pixel_grid
 from mvsa.depth_range import depth_planes as make_depth_planes
 
 # Per-source MLP input of the hero volume, in the official channel order (46 for C = 16).
@@ -50,15 +51,11 @@ def hero_input_channels(feature_dims: int = 16) -> int:
     return 2 * feature_dims + 1 + 1 + 1 + 1 + 1 + 3 + 3 + 3
 
 
-def pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
-    """Homogeneous pixel centres [1, 3, H*W]: rows ``x + 0.5``, ``y + 0.5``, ``1``; x fastest."""
-    ys, xs = torch.meshgrid(
-        torch.arange(height, device=device, dtype=dtype),
-        torch.arange(width, device=device, dtype=dtype),
-        indexing="ij",
-    )
-    grid = torch.stack([xs + 0.5, ys + 0.5, torch.ones_like(xs)], dim=0)  # [3, H, W]
-    return grid.reshape(1, 3, height * width)
+def homogeneous_pixel_grid(height: int, width: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """Homogeneous pixel centres [1, 3, H*W] (rows u, v, 1; x fastest): ``mvsa.camera.pixel_grid``
+    in the layout of the official ``backprojector.pix_coords_13N`` buffer."""
+    uv = pixel_grid(height, width, dtype=dtype, device=device).reshape(height * width, 2).T  # [2, H*W]
+    return torch.cat((uv, torch.ones_like(uv[:1])))[None]  # [1, 3, H*W]
 
 
 class BackprojectDepth(nn.Module):
@@ -68,11 +65,11 @@ class BackprojectDepth(nn.Module):
         super().__init__()
         self.height = height
         self.width = width
-        self.register_buffer("pix_coords_13N", pixel_grid(height, width))
+        self.register_buffer("pix_coords_13N", homogeneous_pixel_grid(height, width))
         self._other: dict[tuple, torch.Tensor] = {}
 
     def reset_buffers(self) -> None:
-        self.pix_coords_13N = pixel_grid(self.height, self.width, device=self.pix_coords_13N.device)
+        self.pix_coords_13N = homogeneous_pixel_grid(self.height, self.width, device=self.pix_coords_13N.device)
         self._other.clear()
 
     def grid(self, height: int, width: int, device, dtype) -> torch.Tensor:
@@ -81,7 +78,7 @@ class BackprojectDepth(nn.Module):
             return self.pix_coords_13N.to(dtype)
         key = (height, width, str(device), dtype)
         if key not in self._other:
-            self._other = {key: pixel_grid(height, width, device=device, dtype=dtype)}
+            self._other = {key: homogeneous_pixel_grid(height, width, device=device, dtype=dtype)}
         return self._other[key]
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
@@ -276,7 +273,7 @@ class CostVolume(nn.Module):
         """Re-initialise the stored pixel grid for another matching resolution."""
         dev = self.backprojector.pix_coords_13N.device
         self.backprojector.height, self.backprojector.width = height, width
-        self.backprojector.pix_coords_13N = pixel_grid(height, width, device=dev)
+        self.backprojector.pix_coords_13N = homogeneous_pixel_grid(height, width, device=dev)
         self.backprojector._other.clear()
 
     # -- geometry --------------------------------------------------------------------------

@@ -1,37 +1,9 @@
-"""Camera geometry for ``mvsa``: the one place where the conventions are written down.
+"""Multi-view geometry for ``mvsa``: rigid transforms, projection, normals from depth, pose
+distances, reprojection and the forward-backward consistency check.
 
-Conventions (used by every module of ``mvsa``)
-----------------------------------------------
-- **Camera frame: OpenCV.** x right, y down, z forward (into the scene).
-- **Poses.** ``world_T_cam`` is the 4x4 camera-to-world transform (a camera-frame point ``p`` is at
-  ``world_T_cam @ p`` in the world); ``cam_T_world`` is its inverse (the extrinsics). A relative
-  pose ``a_T_b = a_T_world @ world_T_b`` maps points of camera ``b`` into camera ``a``.
-- **Intrinsics.** ``K`` is given at the resolution of the image it describes, with the
-  **+0.5 pixel-centre convention** of COLMAP and nerfstudio: the image covers ``[0, W] x [0, H]``
-  and the centre of pixel ``(i, j)`` (column ``i``, row ``j``) is ``(i + 0.5, j + 0.5)``. A
-  camera whose principal point is the image centre has ``cx = W / 2``.
-  OpenCV's calibration (``cv2.calibrateCamera``, ``cv2.projectPoints``) puts pixel centres on
-  integers, so the same camera has ``cx_opencv = cx - 0.5`` and ``cy_opencv = cy - 0.5``
-  (:func:`intrinsics_opencv_to_half` / :func:`intrinsics_half_to_opencv`).
-- **Depth** is z along the optical axis (not the distance along the ray), in the units of the poses.
-  ``0`` (or a non-finite value) marks an invalid depth.
-- **Normals** are unit vectors in the OpenCV camera frame that face the camera:
-  ``n . p <= 0`` for the surface point ``p`` (a wall straight ahead has ``n = (0, 0, -1)``).
-  An invalid normal is the zero vector.
-- **nerfstudio boundary** (only ``mvsa_splat`` crosses it): nerfstudio cameras use the OpenGL frame
-  (x right, y up, z backward). ``world_T_cam_opengl = world_T_cam_opencv @ diag(1, -1, -1, 1)``;
-  the world frame itself is unchanged. Camera-frame vectors (normals, rays) flip y and z.
-
-Resizing intrinsics
--------------------
-With the +0.5 convention a resize by ``(sx, sy)`` maps a continuous pixel coordinate ``u`` to
-``sx * u`` (the image edges 0 and W go to 0 and sx W, which is what ``F.interpolate(...,
-align_corners=False)`` and PIL do), so ``fx, cx`` scale by ``sx`` and ``fy, cy`` by ``sy`` with no
-shift. That is also the rule the official MVSAnywhere code uses for its matching grid (``K`` rows
-0 and 1 multiplied by 0.25): for +0.5 intrinsics the official rule *is* the exact one. For
-integer-centre (OpenCV) intrinsics the exact rule has a half-pixel shift,
-``cx' = (cx + 0.5) sx - 0.5``; applying the plain row scaling to such a ``K`` is off by
-``0.5 (1 - sx)`` pixels. :func:`scale_intrinsics` does both (``pixel_centre="half"|"integer"``).
+The conventions (OpenCV camera frame, camera-to-world ``world_T_cam``, +0.5 pixel centres, z-depth,
+normals facing the camera, the OpenGL flip at the nerfstudio boundary) are stated and implemented
+once in :mod:`mvsa.camera`; this module builds on its pixel grid, rays and back-projection.
 
 All functions take torch tensors (NumPy arrays are accepted where noted) and keep dtype and device.
 Batch conventions: depth ``[B, H, W]`` or ``[H, W]``; ``K`` ``[B, 3, 3]`` or ``[3, 3]``; poses
@@ -47,10 +19,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-ArrayLike = torch.Tensor | np.ndarray
+from mvsa.camera import backproject, pixel_centre, pixel_grid, rays_through
 
-# diag(1, -1, -1): flips y and z; it is its own inverse, so it converts both ways.
-_CV_GL_FLIP = (1.0, -1.0, -1.0)
+ArrayLike = torch.Tensor | np.ndarray
 
 
 def _as_tensor(x: ArrayLike, dtype: torch.dtype | None = None) -> torch.Tensor:
@@ -63,32 +34,16 @@ def _as_tensor(x: ArrayLike, dtype: torch.dtype | None = None) -> torch.Tensor:
 
 
 def invert_rigid(T: torch.Tensor) -> torch.Tensor:
-    """Inverse of rigid 4x4 transforms ``[..., 4, 4]`` via ``[R^T, -R^T t]`` (exact, no solve)."""
+    """Inverse ``[..., 4, 4]`` of rigid transforms ``[..., 4, 4]`` (or ``[..., 3, 4]``, the last row
+    0 0 0 1 implied) via ``[R^T, -R^T t]``: exact, no solve, differentiable."""
     R = T[..., :3, :3]
     t = T[..., :3, 3:]
     Rt = R.transpose(-1, -2)
-    out = torch.zeros_like(T)
+    out = T.new_zeros((*T.shape[:-2], 4, 4))
     out[..., :3, :3] = Rt
     out[..., :3, 3:] = -Rt @ t
     out[..., 3, 3] = 1.0
     return out
-
-
-def is_rigid(T: ArrayLike, atol: float = 1e-4) -> bool:
-    """True if every ``[..., 4, 4]`` matrix is a rigid transform (rotation with det +1, last row 0001).
-
-    Scaled rotations (a similarity transform) are *not* rigid; NaN/inf entries are not either.
-    """
-    T = _as_tensor(T, torch.float64)
-    if T.shape[-2:] != (4, 4) or not torch.isfinite(T).all():
-        return False
-    R = T[..., :3, :3]
-    eye = torch.eye(3, dtype=T.dtype, device=T.device)
-    last = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=T.dtype, device=T.device)
-    orthonormal = torch.allclose(R @ R.transpose(-1, -2), eye.expand_as(R), atol=atol)
-    det_ok = torch.allclose(torch.linalg.det(R), torch.ones((), dtype=T.dtype), atol=atol)
-    last_ok = torch.allclose(T[..., 3, :], last.expand_as(T[..., 3, :]), atol=atol)
-    return bool(orthonormal and det_ok and last_ok)
 
 
 def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
@@ -107,42 +62,7 @@ def transform_points(T: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     return out.reshape(points.shape)
 
 
-# ----------------------------------------------------------------------------- pixels and rays
-
-
-def pixel_grid(
-    height: int,
-    width: int,
-    *,
-    dtype: torch.dtype = torch.float32,
-    device: torch.device | str | None = None,
-) -> torch.Tensor:
-    """Pixel-centre coordinates ``[H, W, 2]`` as ``(u, v)`` = (column + 0.5, row + 0.5)."""
-    v, u = torch.meshgrid(
-        torch.arange(height, dtype=dtype, device=device) + 0.5,
-        torch.arange(width, dtype=dtype, device=device) + 0.5,
-        indexing="ij",
-    )
-    return torch.stack((u, v), dim=-1)
-
-
-def backproject(depth: torch.Tensor, invK: torch.Tensor) -> torch.Tensor:
-    """Camera-frame points of every pixel centre at its z-depth.
-
-    ``depth`` [B, H, W] with ``invK`` [B, 3, 3] (or [3, 3]), or ``depth`` [H, W] with ``invK``
-    [3, 3]. Returns ``[B, H, W, 3]`` (or ``[H, W, 3]``): ``depth * invK @ (u, v, 1)``.
-    """
-    unbatched = depth.dim() == 2
-    if unbatched:
-        depth = depth.unsqueeze(0)
-    batch, height, width = depth.shape
-    if invK.dim() == 2:
-        invK = invK.unsqueeze(0).expand(batch, 3, 3)
-    grid = pixel_grid(height, width, dtype=depth.dtype, device=depth.device)  # [H, W, 2]
-    homog = torch.cat((grid, torch.ones_like(grid[..., :1])), dim=-1)  # [H, W, 3]
-    rays = torch.einsum("bij,hwj->bhwi", invK.to(depth.dtype), homog)  # [B, H, W, 3], z = 1
-    points = rays * depth.unsqueeze(-1)
-    return points[0] if unbatched else points
+# ----------------------------------------------------------------------------- projection
 
 
 def project(
@@ -166,65 +86,6 @@ def project(
     return uv, points[..., 2]
 
 
-# ----------------------------------------------------------------------------- intrinsics
-
-
-def scale_intrinsics(
-    K: ArrayLike,
-    sx: float,
-    sy: float,
-    *,
-    pixel_centre: Literal["half", "integer"] = "half",
-) -> torch.Tensor:
-    """Intrinsics ``[..., 3, 3]`` (or 4x4) of the image resized by ``(sx, sy)``.
-
-    ``pixel_centre="half"`` (our convention, and the official matching-grid rule): multiply row 0
-    by ``sx`` and row 1 by ``sy`` - exact for +0.5 intrinsics. ``pixel_centre="integer"``: the
-    exact rule for OpenCV integer-centre intrinsics, ``c' = (c + 0.5) s - 0.5``.
-    """
-    K = _as_tensor(K).clone()
-    if pixel_centre not in ("half", "integer"):
-        raise ValueError(f"pixel_centre must be 'half' or 'integer', got {pixel_centre!r}")
-    if pixel_centre == "integer":
-        K[..., 0, 2] += 0.5
-        K[..., 1, 2] += 0.5
-    K[..., 0, :3] *= sx
-    K[..., 1, :3] *= sy
-    if pixel_centre == "integer":
-        K[..., 0, 2] -= 0.5
-        K[..., 1, 2] -= 0.5
-    return K
-
-
-def resize_intrinsics(
-    K: ArrayLike,
-    from_hw: tuple[int, int],
-    to_hw: tuple[int, int],
-    *,
-    pixel_centre: Literal["half", "integer"] = "half",
-) -> torch.Tensor:
-    """:func:`scale_intrinsics` for a resize from ``(H, W)`` to ``(H', W')``."""
-    return scale_intrinsics(
-        K, to_hw[1] / from_hw[1], to_hw[0] / from_hw[0], pixel_centre=pixel_centre
-    )
-
-
-def intrinsics_opencv_to_half(K: ArrayLike) -> torch.Tensor:
-    """Integer-centre (OpenCV) intrinsics -> +0.5 intrinsics: ``cx + 0.5, cy + 0.5``."""
-    K = _as_tensor(K).clone()
-    K[..., 0, 2] += 0.5
-    K[..., 1, 2] += 0.5
-    return K
-
-
-def intrinsics_half_to_opencv(K: ArrayLike) -> torch.Tensor:
-    """+0.5 intrinsics -> integer-centre (OpenCV) intrinsics: ``cx - 0.5, cy - 0.5``."""
-    K = _as_tensor(K).clone()
-    K[..., 0, 2] -= 0.5
-    K[..., 1, 2] -= 0.5
-    return K
-
-
 def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> np.ndarray:
     """OpenCV ``world_T_cam`` [4, 4] (float64) at ``eye`` looking at ``target``.
 
@@ -244,52 +105,6 @@ def look_at(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) 
     pose = np.eye(4)
     pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = right, down, forward, eye
     return pose
-
-
-# ----------------------------------------------------------------------------- OpenCV <-> OpenGL
-
-
-def _flip_camera_axes_pose(world_T_cam: ArrayLike) -> ArrayLike:
-    flip = np.diag([*_CV_GL_FLIP, 1.0])
-    if isinstance(world_T_cam, np.ndarray):
-        return world_T_cam @ flip.astype(world_T_cam.dtype)
-    return world_T_cam @ torch.as_tensor(flip, dtype=world_T_cam.dtype, device=world_T_cam.device)
-
-
-def opencv_to_opengl_pose(world_T_cam: ArrayLike) -> ArrayLike:
-    """``world_T_cam`` [..., 4, 4] of an OpenCV camera -> the same camera in the OpenGL frame.
-
-    Right-multiplies by ``diag(1, -1, -1, 1)``: the camera centre and the world stay put, the
-    camera's y and z axes flip. NumPy in, NumPy out; torch in, torch out.
-    """
-    return _flip_camera_axes_pose(world_T_cam)
-
-
-def opengl_to_opencv_pose(world_T_cam: ArrayLike) -> ArrayLike:
-    """``world_T_cam`` [..., 4, 4] of an OpenGL (nerfstudio) camera -> OpenCV frame."""
-    return _flip_camera_axes_pose(world_T_cam)
-
-
-def _flip_camera_axes_vectors(vectors: ArrayLike, channel_dim: int) -> ArrayLike:
-    shape = [1] * vectors.ndim
-    shape[channel_dim] = 3
-    if isinstance(vectors, np.ndarray):
-        return vectors * np.asarray(_CV_GL_FLIP, dtype=vectors.dtype).reshape(shape)
-    flip = torch.tensor(_CV_GL_FLIP, dtype=vectors.dtype, device=vectors.device)
-    return vectors * flip.reshape(shape)
-
-
-def opencv_to_opengl_vectors(vectors: ArrayLike, channel_dim: int = -1) -> ArrayLike:
-    """Camera-frame vectors (normals, rays) OpenCV -> OpenGL: ``(x, y, z) -> (x, -y, -z)``.
-
-    ``channel_dim`` is the axis of size 3 (``-1`` for ``[..., 3]``, ``-3`` for ``[..., 3, H, W]``).
-    """
-    return _flip_camera_axes_vectors(vectors, channel_dim)
-
-
-def opengl_to_opencv_vectors(vectors: ArrayLike, channel_dim: int = -1) -> ArrayLike:
-    """Camera-frame vectors OpenGL -> OpenCV: ``(x, y, z) -> (x, -y, -z)``."""
-    return _flip_camera_axes_vectors(vectors, channel_dim)
 
 
 # ----------------------------------------------------------------------------- normals
@@ -316,7 +131,7 @@ def normals_from_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         K = K.unsqueeze(0).expand(depth.shape[0], 3, 3)
     valid = torch.isfinite(depth) & (depth > 0)  # [B, H, W]
     clean = torch.where(valid, depth, torch.ones_like(depth))
-    points = backproject(clean, torch.linalg.inv(K.to(torch.float64)).to(depth.dtype))
+    points = backproject(clean, K)  # [B, H, W, 3]
 
     def tangent(axis: int) -> tuple[torch.Tensor, torch.Tensor]:
         # axis 2 = columns (u), axis 1 = rows (v); points is [B, H, W, 3]
@@ -429,8 +244,7 @@ def reproject_depth(
 
     K_ref, K_src = batched(K_ref, 3), batched(K_src, 3)
     ref_world_T_cam, src_world_T_cam = batched(ref_world_T_cam, 4), batched(src_world_T_cam, 4)
-    invK_ref = torch.linalg.inv(K_ref.to(torch.float64)).to(depth_ref.dtype)
-    points_ref = backproject(depth_ref, invK_ref)  # [B, H, W, 3]
+    points_ref = backproject(depth_ref, K_ref)  # [B, H, W, 3]
     src_T_ref = torch.linalg.inv(src_world_T_cam.to(torch.float64)) @ ref_world_T_cam.to(
         torch.float64
     )
@@ -499,11 +313,8 @@ def geometric_consistency(
     valid = valid_ref & inside & (sampled > 0)
 
     # lift the source depth at the nearest source pixel centre and bring it back
-    pix_centre = torch.floor(uv_src) + 0.5
-    invK_src = torch.linalg.inv(K_src.to(torch.float64)).to(depth_ref.dtype)
-    rays = torch.cat((pix_centre, torch.ones_like(pix_centre[..., :1])), dim=-1)
-    rays = torch.einsum("bij,bhwj->bhwi", invK_src, rays)
-    points_src = rays * sampled.unsqueeze(-1)
+    centre = pixel_centre(torch.floor(uv_src[..., 0]), torch.floor(uv_src[..., 1]))  # [B, H, W, 2]
+    points_src = rays_through(centre, K_src.to(depth_ref.dtype)) * sampled.unsqueeze(-1)
     ref_T_src = torch.linalg.inv(ref_world_T_cam.to(torch.float64)) @ src_world_T_cam.to(
         torch.float64
     )

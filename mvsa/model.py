@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mvsa.camera import resize_intrinsics
 from mvsa.combiner import CostVolumeViT
 from mvsa.cost_volume import DotCostVolume, ViewAgnosticCostVolume
 from mvsa.decoder import DPTHead
@@ -316,14 +317,10 @@ class MVSA(nn.Module):
         return x.reshape(*lead, 3, H, W)
 
     def matching_K(self, K: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
-        """K [..., 3|4, 3|4] at ``image_hw`` -> 4x4 K of the matching grid (rows 0/1 scaled)."""
+        """K [..., 3|4, 3|4] at ``image_hw`` -> 4x4 K of the matching grid (``mvsa.camera`` resize)."""
         H, W = self.resolution
-        h, w = image_hw
-        K4 = _as_4x4(K)
         s = self.config.matching_scale
-        K4[..., 0, :] *= (s * W) / w
-        K4[..., 1, :] *= (s * H) / h
-        return K4
+        return resize_intrinsics(_as_4x4(K), image_hw, (s * H, s * W))
 
     def prepare_inputs(
         self,

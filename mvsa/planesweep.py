@@ -29,9 +29,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from mvsa.camera import camera_rays, resize_intrinsics
 from mvsa.config import MVSAInputError
 from mvsa.depth_range import depth_planes, heuristic_depth_range, refine_depth_range
-from mvsa.geometry import pixel_grid, resize_intrinsics
 from mvsa.inputs import images_channels_first
 from mvsa.prediction import MVSAPrediction
 
@@ -300,9 +300,7 @@ class PlaneSweep:
         K_w = resize_intrinsics(K, (H, W), (h, w))  # [B, 3, 3]
         src_K_w = resize_intrinsics(src_K, (H, W), (h, w))  # [B, M, 3, 3]
 
-        grid = pixel_grid(h, w, dtype=torch.float64)
-        homog = torch.cat((grid, torch.ones_like(grid[..., :1])), dim=-1)  # [h, w, 3]
-        rays = torch.einsum("bij,hwj->bhwi", torch.linalg.inv(K_w), homog)  # [B, h, w, 3]
+        rays = camera_rays(K_w.double(), h, w)  # [B, h, w, 3], z = 1
         src_T_ref = torch.linalg.inv(src_pose) @ ref_pose.unsqueeze(1)  # [B, M, 4, 4]
         KR = src_K_w @ src_T_ref[..., :3, :3]
         Kt = (src_K_w @ src_T_ref[..., :3, 3:]).squeeze(-1)

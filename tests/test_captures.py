@@ -11,14 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
+from mvsa.camera import flip_opencv_opengl
 from mvsa_splat.captures import (
     Capture,
     CaptureError,
     CaptureFileNotFoundError,
     Frame,
     load_capture,
-    opencv_to_opengl_c2w,
-    opengl_to_opencv_c2w,
     undistort_frame,
     undistorted_frame,
     write_colmap_capture,
@@ -61,23 +60,30 @@ def _tiny_capture(root: Path, frames: int = 2, size: tuple[int, int] = (8, 6)) -
 # ----------------------------------------------------------------------------- conventions
 
 
-def test_opencv_opengl_round_trip_and_axes():
+def test_transforms_json_stores_opengl_poses_and_reads_back_opencv(tmp_path):
     rng = np.random.default_rng(5)
-    poses = np.stack([_random_pose(rng) for _ in range(5)])
-    gl = opencv_to_opengl_c2w(poses)
-    np.testing.assert_allclose(opengl_to_opencv_c2w(gl), poses, atol=1e-12)
-    np.testing.assert_allclose(opengl_to_opencv_c2w(gl[:, :3]), poses, atol=1e-12)  # 3x4 input too
+    root = _tiny_capture(tmp_path / "cap", frames=5)
+    original = load_capture(root)
+    poses = np.stack([_random_pose(rng) for _ in original.frames])
+    original.frames = [f.replace(world_T_cam=pose) for f, pose in zip(original.frames, poses)]
+    write_nerfstudio_capture(original)
+    stored = np.array([f["transform_matrix"] for f in json.loads((root / "transforms.json").read_text())["frames"]])
     # OpenGL looks down -z with y up; OpenCV looks down +z with y down; same centre and x axis
-    np.testing.assert_allclose(gl[:, :3, 2], -poses[:, :3, 2])
-    np.testing.assert_allclose(gl[:, :3, 1], -poses[:, :3, 1])
-    np.testing.assert_allclose(gl[:, :3, 0], poses[:, :3, 0])
-    np.testing.assert_allclose(gl[:, :3, 3], poses[:, :3, 3])
+    np.testing.assert_allclose(stored[:, :3, 2], -poses[:, :3, 2])
+    np.testing.assert_allclose(stored[:, :3, 1], -poses[:, :3, 1])
+    np.testing.assert_allclose(stored[:, :3, 0], poses[:, :3, 0])
+    np.testing.assert_allclose(stored[:, :3, 3], poses[:, :3, 3])
+    np.testing.assert_allclose(load_capture(root).world_T_cams(), poses, atol=1e-12)
+    # a 3x4 transform_matrix (as nerfstudio's own camera_to_worlds) reads the same
+    meta = json.loads((root / "transforms.json").read_text())
+    for frame in meta["frames"]:
+        frame["transform_matrix"] = frame["transform_matrix"][:3]
+    (root / "transforms.json").write_text(json.dumps(meta))
+    np.testing.assert_allclose(load_capture(root).world_T_cams(), poses, atol=1e-12)
 
 
-def test_capture_opengl_helpers_round_trip(room):
+def test_capture_frames_sizes_and_intrinsics(room):
     capture = load_capture(room)
-    again = capture.with_opengl_c2ws(capture.opengl_c2ws()[:, :3])
-    np.testing.assert_allclose(again.world_T_cams(), capture.world_T_cams(), atol=1e-12)
     assert capture.stems == [f"frame_{i:05d}" for i in range(VIEWS)]
     assert capture.image_size == (WIDTH, HEIGHT)
     assert not capture.is_distorted
@@ -137,7 +143,7 @@ def test_nerfstudio_dataparser_accepts_the_capture_as_we_read_it(room):
     transform = outputs.dataparser_transform.numpy().astype(np.float64)  # [3, 4] saved -> dataparser frame
     scale = outputs.dataparser_scale
     for name, c2w in zip(names, cameras.camera_to_worlds.numpy()):
-        ours = transform @ by_name[name].opengl_c2w()
+        ours = transform @ flip_opencv_opengl(by_name[name].world_T_cam)
         ours[:, 3] *= scale
         np.testing.assert_allclose(c2w, ours, atol=1e-4)
     assert len(outputs.metadata["points3D_xyz"]) == 500
@@ -166,7 +172,6 @@ def test_distorted_cameras_round_trip_through_both_formats(model, distortion, tm
         np.testing.assert_allclose(capture.frames[0].distortion, distortion, atol=1e-12)
         np.testing.assert_allclose(capture.world_T_cams(), original.world_T_cams(), atol=1e-6)
         np.testing.assert_allclose(capture.Ks(), original.Ks(), atol=1e-12)
-    assert colmap.undistortion_info()["distorted"]
 
 
 # ----------------------------------------------------------------------------- ground truth

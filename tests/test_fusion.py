@@ -11,7 +11,7 @@ import pytest
 from mvsa_splat.meshing import compare, metrics
 from mvsa_splat.meshing import fusion
 from mvsa_splat.meshing.fusion import DepthView, FusionError
-from mvsa_splat.meshing.render import PinholeView, look_at, pixel_rays
+from mvsa_splat.meshing.render import PinholeView, look_at, view_rays
 
 SAMPLES = 20_000
 VOXEL = 0.05
@@ -38,7 +38,7 @@ def room_views(scale: float = 1.0, count: int = 8, width: int = 80, height: int 
 
 
 def true_depth(scene: o3d.t.geometry.RaycastingScene, view: PinholeView) -> np.ndarray:
-    origins, dirs = pixel_rays(view)  # dirs have camera z = 1, so the hit distance is the z-depth
+    origins, dirs = view_rays(view)  # dirs have camera z = 1, so the hit distance is the z-depth
     rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
     t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
     return np.where(np.isfinite(t), t, 0.0).reshape(view.height, view.width).astype(np.float32)
@@ -138,7 +138,6 @@ def test_open3d_intrinsic_shifts_to_integer_pixel_centres():
     K = np.array([[50.0, 0, 40.0], [0, 60.0, 30.0], [0, 0, 1]])
     intrinsic = fusion.o3d_intrinsic(K, 80, 60)
     assert np.allclose(intrinsic.intrinsic_matrix, [[50, 0, 39.5], [0, 60, 29.5], [0, 0, 1]])
-    assert np.allclose(fusion.scaled_K(K, (80, 60), (40, 30)), [[25, 0, 20], [0, 30, 15], [0, 0, 1]])
 
 
 def test_remove_small_clusters():

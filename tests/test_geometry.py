@@ -1,14 +1,19 @@
-"""Geometry conventions, the depth-range heuristic and cascade, and source selection."""
+"""Camera conventions (mvsa.camera) both ways, geometry, the depth-range heuristic and cascade,
+and source selection."""
 
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
+from mvsa import camera as cam
 from mvsa import geometry as g
 from mvsa.depth_range import depth_planes, heuristic_depth_range, refine_depth_range
 from mvsa.frames import SourceSelectionError, select_all_sources, select_sources, translation_unit, typical_baseline
@@ -47,30 +52,71 @@ def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
 K640 = torch.tensor([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
 
 
-# ----------------------------------------------------------------------------- projection
+# ----------------------------------------------------------------------------- pixels, rays, back-projection
+
+
+def test_pixel_grid_and_pixel_centre_numpy_and_torch():
+    grid = cam.pixel_grid(2, 3)
+    assert isinstance(grid, np.ndarray) and grid.dtype == np.float64 and grid.shape == (2, 3, 2)
+    assert grid[0, 0].tolist() == [0.5, 0.5]
+    assert grid[1, 2].tolist() == [2.5, 1.5]  # (column + 0.5, row + 0.5)
+    grid_t = cam.pixel_grid(2, 3, dtype=torch.float32)
+    assert isinstance(grid_t, torch.Tensor) and grid_t.dtype == torch.float32
+    assert np.array_equal(grid_t.numpy(), grid)  # half-integers are exact in float32
+    assert cam.pixel_centre(np.array([4, 0]), np.array([7, 2])).tolist() == [[4.5, 7.5], [0.5, 2.5]]
+
+
+# skewed, off-centre and anisotropic, so that every entry of K takes part
+K_SKEW = np.array([[210.0, 3.0, 41.3], [0.0, 190.0, 27.9], [0.0, 0.0, 1.0]])
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_camera_rays_project_back_onto_their_pixel_centres(backend):
+    K = torch.tensor(K_SKEW) if backend == "torch" else K_SKEW
+    rays = cam.camera_rays(K, 48, 64)
+    assert type(rays) is type(K) and tuple(rays.shape) == (48, 64, 3)
+    rays = np.asarray(rays)
+    assert np.all(rays[..., 2] == 1.0)  # z = 1: a ray times the z-depth is the point
+    pix = rays @ K_SKEW.T  # project by hand
+    rows, cols = np.mgrid[:48, :64]
+    np.testing.assert_allclose(pix[..., 0] / pix[..., 2], cols + 0.5, atol=1e-9)
+    np.testing.assert_allclose(pix[..., 1] / pix[..., 2], rows + 0.5, atol=1e-9)
+    # the same as inverting K, written out
+    homogeneous = np.concatenate([cam.pixel_grid(48, 64), np.ones((48, 64, 1))], axis=-1)
+    np.testing.assert_allclose(rays, homogeneous @ np.linalg.inv(K_SKEW).T, rtol=1e-12, atol=1e-14)
+    # batched K: one grid of rays per camera
+    batched = cam.camera_rays(np.stack([K_SKEW, K_SKEW * [[2.0], [2.0], [1.0]]]), 48, 64)
+    assert batched.shape == (2, 48, 64, 3)
+    np.testing.assert_allclose(batched[0], rays, rtol=1e-12)
+    np.testing.assert_allclose(batched[1], cam.camera_rays(K_SKEW * [[2.0], [2.0], [1.0]], 48, 64), rtol=1e-12)
+
+
+def test_rays_through_given_pixels_match_the_grid():
+    rows, cols = np.array([0, 5, 47]), np.array([63, 2, 0])
+    rays = cam.rays_through(cam.pixel_centre(cols, rows), K_SKEW)  # [3, 3]
+    np.testing.assert_allclose(rays, cam.camera_rays(K_SKEW, 48, 64)[rows, cols], rtol=1e-12)
+    with pytest.raises(ValueError, match="batch axes"):
+        cam.rays_through(np.zeros(2), np.stack([K_SKEW, K_SKEW]))
 
 
 def test_backproject_project_round_trip_batched():
     torch.manual_seed(0)
     K = torch.stack([K640, K640 * torch.tensor([[0.5], [0.5], [1.0]], dtype=torch.float64)])
     depth = torch.rand(2, 48, 64, dtype=torch.float64) * 5 + 0.5
-    points = g.backproject(depth, torch.linalg.inv(K))
+    points = cam.backproject(depth, K)
     assert points.shape == (2, 48, 64, 3)
     assert torch.allclose(points[..., 2], depth)
     uv, z = g.project(points, K)
-    grid = g.pixel_grid(48, 64, dtype=torch.float64)
+    grid = cam.pixel_grid(48, 64, dtype=torch.float64)
     assert torch.allclose(uv, grid.expand_as(uv), atol=1e-9)
     assert torch.allclose(z, depth)
+    # NumPy in, NumPy out (in the depth's dtype), the same points
+    points_np = cam.backproject(depth.numpy().astype(np.float32), K.numpy())
+    assert isinstance(points_np, np.ndarray) and points_np.dtype == np.float32
+    np.testing.assert_allclose(points_np, points.numpy(), rtol=1e-5)
     # the principal point (W/2, H/2 in the +0.5 convention) lies on the optical axis
-    centre = g.backproject(torch.ones(480, 640, dtype=torch.float64), torch.linalg.inv(K640))
+    centre = cam.backproject(torch.ones(480, 640, dtype=torch.float64), K640)
     assert torch.allclose(centre[239:241, 319:321, :2].mean((0, 1)), torch.zeros(2, dtype=torch.float64))
-
-
-def test_pixel_grid_centres():
-    grid = g.pixel_grid(2, 3)
-    assert grid.shape == (2, 3, 2)
-    assert grid[0, 0].tolist() == [0.5, 0.5]
-    assert grid[1, 2].tolist() == [2.5, 1.5]
 
 
 def test_rigid_transforms_round_trip():
@@ -79,87 +125,123 @@ def test_rigid_transforms_round_trip():
     T = torch.tensor(np.stack([pose(R, rng.normal(size=3)) for R in Rs]))
     inv = g.invert_rigid(T)
     assert torch.allclose(inv, torch.linalg.inv(T), atol=1e-12)
+    assert torch.equal(g.invert_rigid(T[:, :3]), inv)  # 3x4 input (nerfstudio's camera_to_worlds)
     points = torch.tensor(rng.normal(size=(4, 10, 3)))
     back = g.transform_points(inv, g.transform_points(T, points))
     assert torch.allclose(back, points, atol=1e-12)
     assert torch.allclose(g.transform_points(T[0], points[0]), g.transform_points(T[:1], points[:1])[0])
-    assert g.is_rigid(T)
-    assert not g.is_rigid(T * 2.0)  # a similarity, not rigid
-    flipped = T.clone()
-    flipped[:, :3, 0] *= -1  # a reflection: det -1
-    assert not g.is_rigid(flipped)
-    assert not g.is_rigid(torch.full((4, 4), float("nan")))
+
+
+def test_camera_conventions_load_without_torch():
+    """The capture readers use mvsa.camera and stay torch-free (importing torch costs seconds)."""
+    code = "import sys, mvsa.camera, mvsa_splat.captures; print('torch' in sys.modules)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "False"
 
 
 # ----------------------------------------------------------------------------- intrinsics
 
 
-def test_scale_intrinsics_half_is_exact_resize_rule():
-    point = torch.tensor([[0.3, -0.2, 2.0]], dtype=torch.float64)
-    uv_full, _ = g.project(point, K640)
-    K_small = g.scale_intrinsics(K640, 0.25, 0.25)
-    uv_small, _ = g.project(point, K_small)
-    # +0.5 convention: continuous coordinates scale with the image (edges 0 and W map to 0, W/4)
-    assert torch.allclose(uv_small, uv_full * 0.25, atol=1e-12)
-    assert K_small[0].tolist() == [125.0, 0.0, 80.0] and K_small[1].tolist() == [0.0, 125.0, 60.0]
-    assert torch.equal(g.resize_intrinsics(K640, (480, 640), (120, 160)), K_small)
+def _project(K: np.ndarray, points: np.ndarray) -> np.ndarray:
+    pix = points @ K.T
+    return pix[:, :2] / pix[:, 2:]
 
 
-def test_scale_intrinsics_integer_convention_and_conversions():
-    K_cv = g.intrinsics_half_to_opencv(K640)
-    assert K_cv[0, 2] == 319.5 and K_cv[1, 2] == 239.5
-    assert torch.equal(g.intrinsics_opencv_to_half(K_cv), K640)
-    point = torch.tensor([[0.3, -0.2, 2.0]], dtype=torch.float64)
-    uv_cv_full, _ = g.project(point, K_cv)
-    K_cv_small = g.scale_intrinsics(K_cv, 0.25, 0.5, pixel_centre="integer")
-    uv_cv_small, _ = g.project(point, K_cv_small)
-    expected = (uv_cv_full + 0.5) * torch.tensor([0.25, 0.5], dtype=torch.float64) - 0.5
-    assert torch.allclose(uv_cv_small, expected, atol=1e-12)
-    # both routes describe the same camera
-    assert torch.allclose(
-        g.intrinsics_opencv_to_half(K_cv_small), g.scale_intrinsics(K640, 0.25, 0.5), atol=1e-12
-    )
-    with pytest.raises(ValueError, match="pixel_centre"):
-        g.scale_intrinsics(K640, 0.5, 0.5, pixel_centre="corner")
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_resize_intrinsics_scales_projections_and_round_trips(backend):
+    rng = np.random.default_rng(2)
+    points = np.column_stack([rng.uniform(-1, 1, (20, 2)), rng.uniform(1, 4, 20)])
+    K = K640 if backend == "torch" else K640.numpy()
+    small = cam.resize_intrinsics(K, (480, 640), (120, 200))  # rows x 1/4, columns x 5/16
+    assert type(small) is type(K) and small.dtype == K.dtype
+    # +0.5 convention: continuous pixel coordinates scale with the image (edges 0 and W map to 0, W')
+    np.testing.assert_allclose(_project(np.asarray(small), points), _project(K640.numpy(), points) * [200 / 640, 120 / 480], rtol=1e-12)
+    back = cam.resize_intrinsics(small, (120, 200), (480, 640))
+    np.testing.assert_allclose(np.asarray(back), K640.numpy(), rtol=1e-12)
+    assert np.asarray(K)[0, 2] == 320.0  # the input is not modified
+    # 4x4 intrinsics (the model's) resize the same
+    K4 = np.eye(4)
+    K4[:3, :3] = K640.numpy()
+    np.testing.assert_allclose(cam.resize_intrinsics(K4, (480, 640), (120, 200))[:3, :3], np.asarray(small), rtol=1e-12)
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        cam.resize_intrinsics(K, (480, 0), (120, 200))
+
+
+def test_resize_intrinsics_agrees_with_how_images_are_resized():
+    """An image whose pixels hold their own u (and v) coordinate, resized by OpenCV and by torch:
+    each small pixel then holds the full-image coordinate it samples, which the resized K must give."""
+    height, width, small_hw = 48, 64, (12, 20)  # x 1/4 and x 5/16
+    grid = cam.pixel_grid(height, width).astype(np.float32)  # [H, W, 2]
+    by_cv2 = cv2.resize(grid, small_hw[::-1], interpolation=cv2.INTER_LINEAR)  # [h, w, 2]
+    by_torch = torch.nn.functional.interpolate(
+        torch.from_numpy(grid).permute(2, 0, 1)[None], size=small_hw, mode="bilinear", align_corners=False
+    )[0].permute(1, 2, 0).numpy()
+    K = K_SKEW * [[0.3], [0.25], [1.0]]  # some camera of the 64x48 image
+    rays = cam.camera_rays(cam.resize_intrinsics(K, (height, width), small_hw), *small_hw)  # [h, w, 3]
+    sampled = _project(K, rays.reshape(-1, 3)).reshape(*small_hw, 2)  # where they land at full size
+    np.testing.assert_allclose(by_cv2, sampled, atol=1e-4)
+    np.testing.assert_allclose(by_torch, sampled, atol=1e-4)
 
 
 def test_fixture_matching_intrinsics_follow_the_official_rule():
     data = _fixture()
     K = torch.tensor(data["K_b44"][0])
-    K_matching = g.scale_intrinsics(K, 0.25, 0.25)
+    K_matching = cam.resize_intrinsics(K, (480, 640), (120, 160))
     assert torch.allclose(K_matching, torch.tensor(data["K_matching_b44"][0]))
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_half_to_opencv_shift_is_what_opencv_means_by_pixels(backend):
+    """A point on the centre of our pixel (i, j) projects, through cv2.projectPoints with the
+    shifted K, onto OpenCV's pixel (i, j): cv2.remap there reads exactly that pixel."""
+    K = K640 if backend == "torch" else K640.numpy()
+    K_cv = cam.intrinsics_half_to_opencv(K)
+    assert type(K_cv) is type(K) and float(K_cv[0, 2]) == 319.5 and float(K_cv[1, 2]) == 239.5
+    np.testing.assert_array_equal(np.asarray(cam.intrinsics_opencv_to_half(K_cv)), K640.numpy())  # and back
+    cols, rows = np.array([0, 17, 639, 320]), np.array([0, 401, 479, 240])
+    points = cam.backproject(np.full((480, 640), 2.5), K640.numpy())[rows, cols]  # [4, 3]
+    uv_cv, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), np.asarray(K_cv), None)
+    np.testing.assert_allclose(uv_cv[:, 0], np.column_stack([cols, rows]), atol=1e-9)
+    image = np.random.default_rng(3).uniform(0, 1, (480, 640)).astype(np.float32)
+    read = cv2.remap(image, uv_cv[:, :, 0].astype(np.float32), uv_cv[:, :, 1].astype(np.float32), cv2.INTER_LINEAR)
+    np.testing.assert_allclose(read[:, 0], image[rows, cols], atol=1e-6)
+    # without the shift OpenCV would land half a pixel off and blend four pixels
+    uv_unshifted, _ = cv2.projectPoints(points, np.zeros(3), np.zeros(3), K640.numpy(), None)
+    assert np.abs(uv_unshifted[:, 0] - np.column_stack([cols, rows])).min() == pytest.approx(0.5)
 
 
 # ----------------------------------------------------------------------------- OpenCV <-> OpenGL
 
 
-def test_opencv_opengl_pose_conversion_both_ways():
+def test_flip_opencv_opengl_both_ways():
     world_T_cv = look_at(np.array([1.0, -0.5, -2.0]), np.array([0.0, 0.0, 1.0]))
-    world_T_gl = g.opencv_to_opengl_pose(world_T_cv)
+    world_T_gl = cam.flip_opencv_opengl(world_T_cv)
     assert isinstance(world_T_gl, np.ndarray)
-    # same camera centre; OpenGL looks down its -z, which is OpenCV's +z
-    assert np.allclose(world_T_gl[:3, 3], world_T_cv[:3, 3])
-    assert np.allclose(-world_T_gl[:3, 2], world_T_cv[:3, 2])
-    assert np.allclose(-world_T_gl[:3, 1], world_T_cv[:3, 1])  # OpenGL y up = OpenCV -y
-    assert np.allclose(g.opengl_to_opencv_pose(world_T_gl), world_T_cv)
-    # a world point seen by both: camera-frame coordinates differ by the y/z flip
+    # same camera centre; OpenGL looks down its -z, which is OpenCV's +z; OpenGL y up = OpenCV -y
+    np.testing.assert_allclose(world_T_gl[:3, 3], world_T_cv[:3, 3])
+    np.testing.assert_allclose(-world_T_gl[:3, 2], world_T_cv[:3, 2])
+    np.testing.assert_allclose(-world_T_gl[:3, 1], world_T_cv[:3, 1])
+    np.testing.assert_allclose(world_T_gl[:3, 0], world_T_cv[:3, 0])
+    np.testing.assert_array_equal(cam.flip_opencv_opengl(world_T_gl), world_T_cv)  # its own inverse
+    # a world point in front of the camera: z > 0 for OpenCV, z < 0 for OpenGL, y and z flipped
     X = np.array([0.2, 0.1, 1.5, 1.0])
     p_cv = np.linalg.inv(world_T_cv) @ X
     p_gl = np.linalg.inv(world_T_gl) @ X
     assert p_cv[2] > 0 and p_gl[2] < 0
-    assert np.allclose(g.opencv_to_opengl_vectors(p_cv[:3]), p_gl[:3])
-    assert np.allclose(g.opengl_to_opencv_vectors(p_gl[:3]), p_cv[:3])
-    # torch and batched
-    T = torch.tensor(np.stack([world_T_cv, world_T_gl]))
-    assert torch.allclose(g.opengl_to_opencv_pose(g.opencv_to_opengl_pose(T)), T)
+    np.testing.assert_allclose(p_gl[:3], p_cv[:3] * [1.0, -1.0, -1.0])
 
 
-def test_opencv_opengl_normal_maps():
-    normals = torch.zeros(3, 4, 5)
-    normals[2] = -1.0  # facing an OpenCV camera
-    gl = g.opencv_to_opengl_vectors(normals, channel_dim=0)
-    assert torch.all(gl[2] == 1.0)  # facing an OpenGL camera: +z points back at it
-    assert torch.equal(g.opengl_to_opencv_vectors(gl, channel_dim=0), normals)
+def test_flip_opencv_opengl_torch_batched_3x4_and_differentiable():
+    poses = torch.tensor(np.stack([look_at(np.array([1.0, 2.0, -1.0]), np.zeros(3)), np.eye(4)]), requires_grad=True)
+    flipped = cam.flip_opencv_opengl(poses)
+    assert isinstance(flipped, torch.Tensor) and flipped.shape == (2, 4, 4)
+    assert torch.equal(cam.flip_opencv_opengl(flipped), poses)
+    assert torch.equal(cam.flip_opencv_opengl(poses[:, :3]), flipped[:, :3])  # nerfstudio's [C, 3, 4]
+    flipped.sum().backward()
+    assert torch.equal(poses.grad[0, 0], torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"\[\.\.\., 4, 4\]"):
+        cam.flip_opencv_opengl(np.eye(3))
 
 
 # ----------------------------------------------------------------------------- normals
@@ -167,7 +249,7 @@ def test_opencv_opengl_normal_maps():
 
 def plane_depth(normal: np.ndarray, offset: float, K: torch.Tensor, h: int, w: int) -> torch.Tensor:
     """z-depth of the plane n . X = offset seen from the origin."""
-    grid = g.pixel_grid(h, w, dtype=torch.float64)
+    grid = cam.pixel_grid(h, w, dtype=torch.float64)
     rays = torch.cat((grid, torch.ones(h, w, 1, dtype=torch.float64)), -1) @ torch.linalg.inv(K).T
     n = torch.tensor(normal, dtype=torch.float64)
     return offset / (rays @ n)
@@ -183,7 +265,7 @@ def test_normals_of_a_tilted_plane_face_the_camera():
     assert normals.shape == (3, 60, 80)
     expected = torch.tensor(n).view(3, 1, 1)
     assert torch.allclose(normals, expected.expand_as(normals), atol=1e-6)
-    points = g.backproject(depth, torch.linalg.inv(K))
+    points = cam.backproject(depth, K)
     assert ((normals.permute(1, 2, 0) * points).sum(-1) < 0).all()  # n . p <= 0
     # batched form, and the fronto-parallel case (0, 0, -1)
     flat = g.normals_from_depth(torch.full((2, 60, 80), 3.0), K.float().expand(2, 3, 3))

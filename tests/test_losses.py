@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mvsa import geometry as g
+from mvsa.camera import camera_rays
 from mvsa.losses import (
     inverse_depth_gradient_loss,
     multiscale_log_l1,
@@ -115,8 +115,7 @@ def test_normal_loss_from_depth_of_two_planes():
     angle = 0.4
 
     def plane(n):
-        grid = g.pixel_grid(48, 64, dtype=torch.float64)
-        rays = torch.cat((grid, torch.ones(48, 64, 1, dtype=torch.float64)), -1) @ torch.linalg.inv(K).T
+        rays = camera_rays(K.double(), 48, 64)  # [48, 64, 3], z = 1
         return -2.0 / (rays @ torch.tensor(n, dtype=torch.float64))
 
     wall = plane([0.0, 0.0, -1.0])[None]

@@ -9,7 +9,8 @@ import torch
 import yaml
 
 from mvsa_splat.splat import losses
-from mvsa_splat.splat.datamanager import convert_normals, downscale_maps, masked_area_downscale, resize_maps
+from mvsa.camera import flip_opencv_opengl
+from mvsa_splat.splat.datamanager import downscale_maps, masked_area_downscale, resize_maps
 
 torch.set_num_threads(2)
 
@@ -346,11 +347,14 @@ def test_a_plane_of_gaussians_renders_the_planes_normal_and_depth():
         out = model.get_outputs(camera)
     covered = out["accumulation"][..., 0] > 0.99
     assert covered.float().mean() > 0.9
-    n_cv = convert_normals(n_gl, "opengl")  # the same vector in the OpenCV camera frame
+    # the same vector in the OpenCV camera frame: the camera's OpenCV axes are the columns of the
+    # flipped identity pose (world = OpenGL camera frame here)
+    opencv_axes = flip_opencv_opengl(torch.eye(4))[:3, :3]
+    n_cv = opencv_axes.T @ n_gl
     cos = (out["normal"][covered] * n_cv).sum(-1)
     assert cos.min() > math.cos(math.radians(1.0))
     K = _K(width, height, f)
-    true_depth = _plane_depth(width, height, K, n_cv, convert_normals(centre, "opengl"))
+    true_depth = _plane_depth(width, height, K, n_cv, opencv_axes.T @ centre)
     rel = ((out["depth"][..., 0] - true_depth).abs() / true_depth)[covered]
     # expected depth composites Gaussian *centre* depths; on a tilted plane the nearer, front-most
     # Gaussians weigh more, a bias of a few percent that shrinks with the Gaussians' size
@@ -363,16 +367,6 @@ def test_a_plane_of_gaussians_renders_the_planes_normal_and_depth():
 
 
 # ----------------------------------------------------------------------------- maps
-
-
-def test_convert_normals_round_trips():
-    n = torch.nn.functional.normalize(torch.randn(5, 7, 3), dim=-1)
-    gl = convert_normals(n, "opengl")
-    assert torch.allclose(gl, n * torch.tensor([1.0, -1.0, -1.0]))
-    assert torch.allclose(convert_normals(gl, "opengl"), n)
-    assert torch.equal(convert_normals(n, "opencv"), n)
-    with pytest.raises(ValueError):
-        convert_normals(n, "vulkan")  # type: ignore[arg-type]
 
 
 def test_map_downscale_uses_splatfactos_blocks_and_ignores_invalid_depth():

@@ -18,8 +18,6 @@ from .capture import (
     CaptureFileNotFoundError,
     Frame,
     GroundTruth,
-    opencv_to_opengl_c2w,
-    opengl_to_opencv_c2w,
 )
 from .colmap_reader import read_colmap, write_colmap_capture
 from .load import load_capture
@@ -34,8 +32,6 @@ __all__ = [
     "Frame",
     "GroundTruth",
     "load_capture",
-    "opencv_to_opengl_c2w",
-    "opengl_to_opencv_c2w",
     "read_colmap",
     "read_nerfstudio",
     "undistort_frame",

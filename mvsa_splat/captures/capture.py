@@ -1,12 +1,13 @@
 """Plain-data description of a capture: frames, intrinsics, poses, units, optional ground truth.
 
-Conventions (the ones `mvsa/` expects; stated once here):
+Camera conventions are those of ``mvsa.camera`` (written and converted there, once):
 
-- ``world_T_cam``: camera-to-world 4x4, **OpenCV** camera frame (x right, y down, z forward).
+- ``world_T_cam``: camera-to-world 4x4, **OpenCV** camera frame (x right, y down, z forward);
+  ``mvsa.camera.flip_opencv_opengl`` converts to and from nerfstudio's OpenGL poses.
 - ``K``: 3x3 intrinsics at the frame's own resolution with pixel centres at **+0.5**
   (COLMAP / nerfstudio convention: the centre of the top-left pixel is (0.5, 0.5), so the image
   spans [0, W] x [0, H] and a centred principal point is (W/2, H/2)). OpenCV uses integer pixel
-  centres; `undistort_frame` shifts by 0.5 around every OpenCV call.
+  centres; `undistort_frame` converts K around every OpenCV call.
 - depth = z along the optical axis in capture units; normals are unit vectors in the OpenCV camera
   frame facing the camera (n . view_dir <= 0).
 - World frame: the frame the poses are stored in. For a nerfstudio ``transforms.json`` that is the
@@ -34,24 +35,6 @@ class CaptureError(ValueError):
 
 class CaptureFileNotFoundError(CaptureError, FileNotFoundError):
     """A file a capture refers to (image, model, transforms.json) does not exist."""
-
-
-def opencv_to_opengl_c2w(world_T_cam: np.ndarray) -> np.ndarray:
-    """OpenCV camera-to-world [..., 4, 4] -> OpenGL (nerfstudio) camera-to-world [..., 4, 4], float64."""
-    from mvsa.geometry import opencv_to_opengl_pose  # imported here: mvsa.geometry loads torch
-
-    return opencv_to_opengl_pose(np.asarray(world_T_cam, dtype=np.float64))
-
-
-def opengl_to_opencv_c2w(c2w_opengl: np.ndarray) -> np.ndarray:
-    """OpenGL (nerfstudio) camera-to-world [..., 4, 4] (or [..., 3, 4]) -> OpenCV camera-to-world [..., 4, 4]."""
-    from mvsa.geometry import opengl_to_opencv_pose
-
-    c2w = np.asarray(c2w_opengl, dtype=np.float64)
-    if c2w.shape[-2] == 3:
-        bottom = np.broadcast_to(np.array([0.0, 0.0, 0.0, 1.0]), c2w.shape[:-2] + (1, 4))
-        c2w = np.concatenate([c2w, bottom], axis=-2)
-    return opengl_to_opencv_pose(c2w)
 
 
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
@@ -131,10 +114,6 @@ class Frame:
         """True when the frame needs `undistort_frame` before a pinhole model (MVSA) can use it."""
         return self.camera_model != "PINHOLE" and bool(np.any(np.asarray(self.distortion) != 0.0))
 
-    def opengl_c2w(self) -> np.ndarray:
-        """Camera-to-world [4, 4] in nerfstudio's OpenGL camera frame (x right, y up, z back)."""
-        return opencv_to_opengl_c2w(self.world_T_cam)
-
     def replace(self, **changes: Any) -> Frame:
         """A copy with some fields changed (e.g. `frame.replace(K=K_new, camera_model="PINHOLE")`)."""
         return dataclasses.replace(self, **changes)
@@ -195,7 +174,9 @@ class Capture:
     """Where the frames came from: "nerfstudio", "colmap", "synthetic", "middlebury"."""
     applied_transform: np.ndarray | None = None
     """[4, 4] transform ns-process-data applied to the original poses (original world -> this world);
-    the poses here are already in the transformed frame. None if the file does not say."""
+    the poses here are already in the transformed frame. None if the file does not say; for a nerfstudio
+    capture with ``colmap/sparse/0`` and no such field, the one nerfstudio's dataparser assumes
+    (``metadata["applied_transform_assumed"]``)."""
     applied_scale: float | None = None
     """Scale ns-process-data applied to the original poses (already applied here); None if not given.
     Note: nerfstudio's dataparser multiplies its reported `dataparser_scale` by it."""
@@ -244,26 +225,3 @@ class Capture:
         """All intrinsics [N, 3, 3] (+0.5 pixel centres)."""
         return np.stack([frame.K for frame in self.frames])
 
-    def opengl_c2ws(self) -> np.ndarray:
-        """All camera-to-world poses [N, 4, 4] in nerfstudio's OpenGL camera frame."""
-        return opencv_to_opengl_c2w(self.world_T_cams())
-
-    def with_opengl_c2ws(self, c2ws_opengl: np.ndarray) -> Capture:
-        """A copy whose poses are replaced by nerfstudio OpenGL camera-to-worlds [N, 4, 4] or [N, 3, 4]."""
-        poses = opengl_to_opencv_c2w(c2ws_opengl)
-        if len(poses) != len(self.frames):
-            raise CaptureError(f"{len(poses)} poses for {len(self.frames)} frames of {self.root}; pass one pose per frame")
-        frames = [frame.replace(world_T_cam=pose) for frame, pose in zip(self.frames, poses)]
-        return dataclasses.replace(self, frames=frames)
-
-    def undistortion_info(self) -> dict[str, Any]:
-        """What a consumer must record: whether images were undistorted and which K the outputs refer to."""
-        from .undistort import undistorted_K
-
-        return {
-            "distorted": self.is_distorted,
-            "note": "depth/normal maps refer to the undistorted pinhole K below (pixel centres at +0.5)"
-            if self.is_distorted
-            else "pinhole capture; maps refer to the capture's own K (pixel centres at +0.5)",
-            "K": {frame.stem: undistorted_K(frame).tolist() for frame in self.frames},
-        }

@@ -1,9 +1,9 @@
 """Undistort OPENCV / OPENCV_FISHEYE frames to a pinhole camera with OpenCV.
 
 Our K has pixel centres at +0.5 (COLMAP/nerfstudio); OpenCV puts pixel centres at integers. Every
-call into OpenCV therefore uses K with (cx, cy) shifted by -0.5 and the K it returns is shifted back
-by +0.5. The undistorted image keeps the frame's size; its K (`undistorted_K`) is what depth maps
-computed on it refer to.
+call into OpenCV therefore gets ``mvsa.camera.intrinsics_half_to_opencv(K)`` and the K it returns
+goes back through ``intrinsics_opencv_to_half``. The undistorted image keeps the frame's size; its K
+(`undistorted_K`) is what depth maps computed on it refer to.
 """
 
 from __future__ import annotations
@@ -14,16 +14,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mvsa.camera import intrinsics_half_to_opencv, intrinsics_opencv_to_half
+
 from .capture import CaptureError, Frame
 
 _DUMMY = Path("undistort")  # image path of the throwaway frame the map cache builds
-
-
-def _shift_principal_point(K: np.ndarray, offset: float) -> np.ndarray:
-    shifted = np.array(K, dtype=np.float64, copy=True)
-    shifted[0, 2] += offset
-    shifted[1, 2] += offset
-    return shifted
 
 
 def opencv_distortion(frame: Frame) -> np.ndarray:
@@ -55,7 +50,7 @@ def _maps(key: tuple) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
                   camera_model=model, distortion=np.array(dist6))
     if not frame.is_distorted:
         return K, None, None
-    K_cv = _shift_principal_point(K, -0.5)
+    K_cv = intrinsics_half_to_opencv(K)
     dist = opencv_distortion(frame)
     size = (int(width), int(height))
     if model == "OPENCV":
@@ -67,7 +62,7 @@ def _maps(key: tuple) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]
         map_x, map_y = cv2.fisheye.initUndistortRectifyMap(K_cv, dist, np.eye(3), K_new_cv, size, cv2.CV_32FC1)
     else:
         raise CaptureError(f"camera model {model!r} cannot be undistorted; use PINHOLE, OPENCV or OPENCV_FISHEYE")
-    return _shift_principal_point(K_new_cv, 0.5), map_x, map_y
+    return intrinsics_opencv_to_half(K_new_cv), map_x, map_y
 
 
 def undistorted_K(frame: Frame) -> np.ndarray:

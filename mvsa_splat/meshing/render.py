@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 import open3d as o3d
 
+from mvsa.camera import camera_rays
 from mvsa.geometry import look_at  # noqa: F401  (re-exported: views are built with it)
 
 
@@ -37,15 +38,13 @@ class PinholeView:
     height: int
 
 
-def pixel_rays(view: PinholeView) -> tuple[np.ndarray, np.ndarray]:
+def view_rays(view: PinholeView) -> tuple[np.ndarray, np.ndarray]:
     """World-space ray origins [H*W, 3] and unnormalised directions [H*W, 3] through pixel centres.
 
     Directions are scaled so that their camera-frame z is 1: a hit distance ``t`` along them is the
     z-depth of the hit.
     """
-    u, v = np.meshgrid(np.arange(view.width) + 0.5, np.arange(view.height) + 0.5)  # [H, W]
-    pix = np.stack([u, v, np.ones_like(u)], axis=-1).reshape(-1, 3)  # [H*W, 3]
-    cam_dirs = pix @ np.linalg.inv(view.K).T  # [H*W, 3], z = 1
+    cam_dirs = camera_rays(np.asarray(view.K, dtype=np.float64), view.height, view.width).reshape(-1, 3)  # z = 1
     rotation = view.world_T_cam[:3, :3]
     dirs = cam_dirs @ rotation.T
     origins = np.broadcast_to(view.world_T_cam[:3, 3], dirs.shape)
@@ -127,7 +126,7 @@ def render_mesh(
     if scene is None:
         scene = _scene_for(vertices, triangles)
     face_normals = _face_normals(vertices, triangles)  # [F, 3]
-    origins, dirs = pixel_rays(view)
+    origins, dirs = view_rays(view)
     pending = np.arange(len(dirs))  # rays still looking for a front-facing hit
     t_start = np.zeros(len(dirs))
     fallback = np.full(len(dirs), False)  # first back-face hit, shown when nothing lies behind it

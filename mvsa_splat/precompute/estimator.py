@@ -18,6 +18,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mvsa.camera import resize_intrinsics
 from mvsa_splat.precompute.feature_cache import FeatureCache
 
 CHECKPOINT_ENV = "MVSA_CHECKPOINT"
@@ -101,14 +102,6 @@ def resize_for_model(image: np.ndarray, resolution_hw: tuple[int, int]) -> torch
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).contiguous()
 
 
-def scale_K(K: np.ndarray, from_wh: tuple[int, int], to_wh: tuple[int, int]) -> np.ndarray:
-    """K for a resized image (pixel centres at +0.5: the edges map to the edges, so K scales)."""
-    K = np.array(K, dtype=np.float64)
-    K[0] *= to_wh[0] / from_wh[0]
-    K[1] *= to_wh[1] / from_wh[1]
-    return K
-
-
 class FrameLoader:
     """Model-resolution images, read ahead in background threads and kept in the feature cache."""
 
@@ -138,7 +131,7 @@ class FrameLoader:
             future = self.pending.pop(index, None) or self.pool.submit(self._load, index)
             image, K, full_wh, undistorted = future.result()
             self.full_K[index], self.full_wh[index], self.undistorted[index] = K, full_wh, undistorted
-            model_K = scale_K(K, full_wh, (self.resolution_hw[1], self.resolution_hw[0]))
+            model_K = resize_intrinsics(K, (full_wh[1], full_wh[0]), self.resolution_hw)
             return image, torch.from_numpy(model_K)
 
         image, K = self.cache.get_or_compute(("image", index), compute)

@@ -25,6 +25,7 @@ from typing import Callable, Literal
 import torch
 import torch.nn.functional as F
 
+from mvsa.camera import camera_rays
 from mvsa.config import ConfigFileError, dataclass_from_mapping, read_config_file
 
 DepthLossKind = Literal["l1", "log_l1", "edge_aware_log_l1", "scale_invariant"]
@@ -252,18 +253,16 @@ def depth_normal_loss(
     return weighted_mean(normal_error(depth_normal, prior_normal), w)
 
 
-def pixel_rays(height: int, width: int, K: torch.Tensor) -> torch.Tensor:
-    """Camera rays [3, H, W] with z = 1 through the pixel centres (+0.5 convention), OpenCV frame."""
-    fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
-    return _cached_rays(height, width, fx, fy, cx, cy, K.dtype, str(K.device))
+def _camera_rays_chw(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """``mvsa.camera.camera_rays`` of K [3, 3] channels first, [3, H, W] (z = 1), cached: the
+    training loop asks for the same few cameras every step."""
+    return _cached_rays(tuple(K.detach().flatten().tolist()), height, width, K.dtype, str(K.device))
 
 
 @lru_cache(maxsize=64)
-def _cached_rays(height: int, width: int, fx: float, fy: float, cx: float, cy: float, dtype: torch.dtype, device: str) -> torch.Tensor:
-    u = (torch.arange(width, dtype=torch.float64) + 0.5 - cx) / fx  # [W]
-    v = (torch.arange(height, dtype=torch.float64) + 0.5 - cy) / fy  # [H]
-    rays = torch.stack((u.expand(height, width), v[:, None].expand(height, width), torch.ones(height, width, dtype=torch.float64)))
-    return rays.to(dtype=dtype, device=device)
+def _cached_rays(K_entries: tuple[float, ...], height: int, width: int, dtype: torch.dtype, device: str) -> torch.Tensor:
+    K = torch.tensor(K_entries, dtype=torch.float64).view(3, 3)  # rays in float64, then rounded once
+    return camera_rays(K, height, width).permute(2, 0, 1).to(dtype=dtype, device=device).contiguous()
 
 
 def _one_sided_tangent(points: torch.Tensor, dim: int) -> torch.Tensor:
@@ -290,7 +289,7 @@ def normals_from_rendered_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.T
     depth is valid everywhere, so this leaner version suffices in the training loop.)
     K [3, 3] at the depth's resolution, +0.5 pixel centres."""
     height, width = depth.shape
-    points = depth[None] * pixel_rays(height, width, K.to(depth.dtype))  # [3, H, W]
+    points = depth[None] * _camera_rays_chw(K.to(depth.dtype), height, width)  # [3, H, W]
     along_u = _one_sided_tangent(points, 2)
     along_v = _one_sided_tangent(points, 1)
     normals = cross(along_v, along_u)  # x right, y down: v x u faces the camera

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mvsa.camera import intrinsics_opencv_to_half, resize_intrinsics
+
 from ..capture import Capture, CaptureError, Frame, intrinsics_matrix
 
 FOCAL_PX = 994.978
@@ -54,8 +56,12 @@ def depth_from_disparity(disparity: np.ndarray) -> np.ndarray:
 
 def motorcycle_intrinsics() -> tuple[np.ndarray, np.ndarray]:
     """(K_left, K_right) with +0.5 pixel centres (see the module docstring)."""
-    cx, cy = CX_PX + 0.125, CY_PX + 0.125
-    return intrinsics_matrix(FOCAL_PX, FOCAL_PX, cx, cy), intrinsics_matrix(FOCAL_PX, FOCAL_PX, cx + DOFFS_PX, cy)
+    # Middlebury's full-resolution calibration (integer pixel centres), then the 4x down-sampling
+    K_full = intrinsics_matrix(4 * FOCAL_PX, 4 * FOCAL_PX, 4 * CX_PX, 4 * CY_PX)
+    K_left = resize_intrinsics(intrinsics_opencv_to_half(K_full), (4, 4), (1, 1))  # cx = CX_PX + 0.125
+    K_right = K_left.copy()
+    K_right[0, 2] += DOFFS_PX  # doffs = cx_right - cx_left, a difference: no pixel-centre shift
+    return K_left, K_right
 
 
 def middlebury_motorcycle(cache_dir: str | Path, overwrite: bool = False) -> Capture:

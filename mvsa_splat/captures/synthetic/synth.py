@@ -29,6 +29,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mvsa.camera import camera_rays, pixel_centre, rays_through
 from mvsa.geometry import look_at
 
 from ..capture import Capture, CaptureError, Frame, intrinsics_matrix
@@ -89,9 +90,8 @@ class Renderer:
     def _camera_rays(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
         key = (width, height, tuple(K.ravel()))
         if key not in self._rays_cache:
-            xs, ys = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-            pix = np.stack([xs, ys, np.ones_like(xs)], axis=-1).reshape(-1, 3)
-            self._rays_cache = {key: (pix @ np.linalg.inv(K).T).astype(np.float32)}  # [HW, 3], z = 1
+            rays = camera_rays(np.asarray(K, dtype=np.float64), height, width)  # [H, W, 3], z = 1
+            self._rays_cache = {key: rays.reshape(-1, 3).astype(np.float32)}
         return self._rays_cache[key]
 
     def _sample(self, material: np.ndarray, u: np.ndarray, v: np.ndarray, level: np.ndarray) -> np.ndarray:
@@ -199,8 +199,7 @@ def sample_surface_points(render: dict, K: np.ndarray, world_T_cam: np.ndarray, 
     picks = rng.choice(len(weight), size=count, replace=False, p=weight / weight.sum())
     ys, xs = np.divmod(picks, render["depth"].shape[1])
     depth = render["depth"][ys, xs].astype(np.float64)
-    pix = np.stack([xs + 0.5, ys + 0.5, np.ones_like(depth)], axis=1)
-    cam = (pix @ np.linalg.inv(K).T) * depth[:, None]
+    cam = rays_through(pixel_centre(xs, ys), np.asarray(K, dtype=np.float64)) * depth[:, None]
     world = cam @ world_T_cam[:3, :3].T + world_T_cam[:3, 3]
     sigma = 0.002 + 0.003 * depth
     sigma[rng.random(count) < 0.02] *= 15.0  # a few outliers, as triangulation leaves them
