@@ -125,6 +125,8 @@ def test_regularise_false_trains_plain_splatfacto_without_maps(captures):
     assert not torch.equal(before, model.means.detach())
     camera, batch = pipeline.datamanager.next_train(3)
     assert "mvsa_depth" not in batch and "normal" not in model.get_outputs(camera)
+    with pytest.raises(TypeError, match="takes a nerfstudio Cameras, got Tensor"):
+        model.get_outputs(camera.camera_to_worlds)
 
 
 def test_loss_terms_are_computed_once_whichever_of_metrics_and_losses_comes_first(captures):

@@ -9,9 +9,11 @@ What it changes in nerfstudio's SplatfactoModel (1.1.5, gsplat 1.4):
   facing the camera, OpenCV camera frame) in *one* rasterisation: the SH colours are evaluated
   first and the normals ride along as three extra colour channels;
 - adds the depth, normal, depth-normal (VCR-GauS weighted) and flattening terms of
-  ``mvsa_splat.splat.losses``, each logged as its own entry of the loss dict (weighted) and of the
-  metrics dict (raw, ``mvsa/...``); ``--pipeline.model.regularise False`` turns them all off and
-  renders exactly as Splatfacto does (plain splatfacto on the same rasteriser, for comparisons);
+  ``mvsa_splat.splat.losses``, computed once per render in ``get_loss_dict`` and logged as its own
+  entry of the loss dict (weighted) and of the metrics dict (raw, detached, ``mvsa/...``), whichever
+  of the two nerfstudio asks for first; refuses at set-up to regularise a capture whose training
+  views lack maps (the datamanager records which have them); ``--pipeline.model.regularise False``
+  turns the terms off, needs no maps and renders exactly as Splatfacto does (for comparisons);
 - LPIPS: torchmetrics downloads AlexNet when it is built; without the weights in the torch hub
   cache it is skipped with one warning instead of failing (or touching the network).
 """
@@ -65,7 +67,8 @@ class MVSASplatfactoModelConfig(SplatfactoModelConfig):
     regularise: bool = True
     """Use the MVSA priors. False = plain Splatfacto (same rasteriser), for comparisons."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
-    """auto: gsplat's CUDA rasteriser on CUDA devices, the pure-PyTorch tile rasteriser elsewhere."""
+    """auto: gsplat's CUDA rasteriser on a CUDA device where its backend builds and renders, the
+    pure-PyTorch tile rasteriser elsewhere (mvsa_splat.raster.select); gsplat / torch: that one."""
     depth: losses.DepthTermConfig = field(default_factory=losses.loss_default("depth"))
     """Depth term between the rendered expected depth and the MVSA depth."""
     normal: losses.TermConfig = field(default_factory=losses.loss_default("normal"))
@@ -222,8 +225,8 @@ class MVSASplatfactoModel(SplatfactoModel):
 
     def _camera_matrices(self, camera: Cameras) -> Tuple[torch.Tensor, torch.Tensor, int, int]:
         """(view matrix [1, 4, 4], K [1, 3, 3], width, height) at the render's resolution, on the
-        model's device: Splatfacto puts K on ``.cuda()`` and compiles its view matrix with
-        torch.compile (minutes on a CPU)."""
+        model's device: Splatfacto puts K on ``.cuda()`` and builds its view matrix with a
+        torch.compile'd function (slow to compile on a CPU)."""
         if self.training:
             assert camera.shape[0] == 1, "Only one camera at a time"
             camera_to_worlds = self.camera_optimizer.apply_to_camera(camera)
