@@ -87,7 +87,8 @@ class Renderer:
         self.atlas = rgba.view(np.uint32).ravel()  # all levels of all materials, RGBA8 packed: 1 gather per texel
         self._rays_cache: dict = {}
 
-    def _camera_rays(self, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    def _cached_camera_rays(self, K: np.ndarray, height: int, width: int) -> np.ndarray:
+        """``mvsa.camera.camera_rays`` [H*W, 3] float32, kept for the next view of the same camera."""
         key = (width, height, tuple(K.ravel()))
         if key not in self._rays_cache:
             rays = camera_rays(np.asarray(K, dtype=np.float64), height, width)  # [H, W, 3], z = 1
@@ -120,7 +121,7 @@ class Renderer:
         """-> image [H, W, 3] uint8 RGB, depth [H, W] float32 (0 = miss), normals [H, W, 3] float32, valid [H, W]."""
         import open3d as o3d
 
-        dirs_cam = self._camera_rays(K, width, height)  # [N, 3], z = 1
+        dirs_cam = self._cached_camera_rays(K, height, width)  # [N, 3], z = 1
         rotation = world_T_cam[:3, :3].astype(np.float32)
         dirs_world = dirs_cam @ rotation.T
         rays = np.empty((len(dirs_cam), 6), dtype=np.float32)
