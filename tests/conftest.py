@@ -8,7 +8,13 @@ Tests that need ../shared/ fail (not skip) when it is missing.
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
+
+# Before torch loads libgomp, and inherited by the ns-train / precompute subprocesses the tests
+# start: spinning OpenMP workers made CPU training ~20x slower on a shared 2-core machine. `make
+# test` exports it too; this covers a plain `pytest`. (The package itself no longer sets it.)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np
 import pytest
