@@ -16,16 +16,18 @@ from typing import TYPE_CHECKING, Any
 
 _LAZY = {
     "MVSA": "mvsa.model",
-    "MVSAConfig": "mvsa.model",
-    "MVSAInputError": "mvsa.model",
-    "MVSAInputs": "mvsa.model",
-    "UnsupportedResolutionError": "mvsa.model",
+    "MVSAConfig": "mvsa.config",
+    "MVSAInputError": "mvsa.config",
+    "MVSAInputs": "mvsa.inputs",
+    "UnsupportedResolutionError": "mvsa.config",
     "build_model": "mvsa.model",
     "MVSAPrediction": "mvsa.prediction",
 }
 
 if TYPE_CHECKING:
-    from mvsa.model import MVSA, MVSAConfig, MVSAInputError, MVSAInputs, UnsupportedResolutionError, build_model
+    from mvsa.config import MVSAConfig, MVSAInputError, UnsupportedResolutionError
+    from mvsa.inputs import MVSAInputs
+    from mvsa.model import MVSA, build_model
     from mvsa.prediction import MVSAPrediction
 
 

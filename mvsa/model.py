@@ -21,22 +21,12 @@ from torch import nn
 
 from mvsa.camera import resize_intrinsics
 from mvsa.combiner import CostVolumeViT
+from mvsa.config import MVSAConfig, MVSAInputError, check_resolution, load_config
 from mvsa.cost_volume import DotCostVolume, ViewAgnosticCostVolume
 from mvsa.decoder import DPTHead
 from mvsa.depth_range import heuristic_depth_range, refine_depth_range
 from mvsa.encoders import MatchingEncoder, MonoEncoder
-from mvsa.prediction import MVSAPrediction
-from mvsa.config import (  # noqa: F401  (re-exported)
-    RESOLUTION_MULTIPLE,
-    MVSAConfig,
-    MVSAInputError,
-    UnsupportedResolutionError,
-    VitConfig,
-    check_resolution,
-    config_file,
-    load_config,
-)
-from mvsa.inputs import (  # noqa: F401  (re-exported)
+from mvsa.inputs import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     MVSAInputs,
@@ -45,9 +35,9 @@ from mvsa.inputs import (  # noqa: F401  (re-exported)
     _inverse_pose,
     _to_tensor,
     _warn_if_slow_cpu_bf16,
-    cpu_has_native_bf16,
     images_channels_first,
 )
+from mvsa.prediction import MVSAPrediction
 
 # ---------------------------------------------------------------------------------------------
 # The model
@@ -535,17 +525,4 @@ def build_model(
     raise ValueError(f"init must be 'random', 'empty' or 'meta', got {init!r}")
 
 
-__all__ = [
-    "MVSA",
-    "MVSAConfig",
-    "MVSAInputs",
-    "MVSAInputError",
-    "UnsupportedResolutionError",
-    "VitConfig",
-    "build_model",
-    "check_resolution",
-    "config_file",
-    "cpu_has_native_bf16",
-    "load_config",
-    "RESOLUTION_MULTIPLE",
-]
+__all__ = ["MVSA", "build_model"]

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 import mvsa
-from mvsa.model import MVSAConfig, MVSAInputError, load_config
+from mvsa.config import MVSAConfig, MVSAInputError, load_config
 
 H, W = 64, 96
 

@@ -30,7 +30,7 @@ import pytest
 import torch
 
 from mvsa.depth_range import refine_depth_range
-from mvsa.model import MVSAInputs
+from mvsa.inputs import MVSAInputs
 
 TOL = 1e-4
 PLANE_RTOL = 1e-6  # last-bit differences of exp across CPU families; << the plane spacing

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 import mvsa
-from mvsa.model import UnsupportedResolutionError, load_config
+from mvsa.config import UnsupportedResolutionError, load_config
 
 from conftest import TRAINING_ONLY_PREFIXES, manifest_rows
 

@@ -426,7 +426,7 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     """Errors that mean bad input (their message says what and how to fix it): no traceback."""
     from mvsa.checkpoint import CheckpointError
     from mvsa.frames import SourceSelectionError
-    from mvsa.model import MVSAInputError
+    from mvsa.config import MVSAInputError
     from mvsa.planesweep import PlaneSweepInputError
     from mvsa_splat.captures import CaptureError
     from mvsa_splat.precompute.estimator import FrameImageError
