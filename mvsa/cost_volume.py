@@ -17,6 +17,9 @@ The arithmetic is the same, so results agree to float rounding.
 
 Submodule and buffer names follow the official state dict: ``linear_ramp_1d11``,
 ``backprojector.pix_coords_13N``, ``projector.eps`` and ``mlp.net.{0,2,4}``.
+
+Longer than our ~450-line rule on purpose: the two volumes share the chunked sweep, the warping and
+the thread pool; splitting them would put one algorithm in two files.
 """
 
 from __future__ import annotations

@@ -7,6 +7,10 @@ official model are not part of this one.
 
 Conventions: OpenCV cameras (x right, y down, z forward), ``world_T_cam`` camera-to-world, K at
 the image resolution with pixel centres at +0.5, depth = z in the units of the poses.
+
+Longer than our ~450-line rule on purpose: it is one ``nn.Module`` whose encoders, single pass,
+input preparation and cascade share the model's state and the official state-dict names; the
+pieces without state already live apart (``config``, ``inputs``, ``depth_range``, ``prediction``).
 """
 
 from __future__ import annotations
