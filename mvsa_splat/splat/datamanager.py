@@ -173,7 +173,6 @@ class MVSADataset(InputDataset):
         super().__init__(dataparser_outputs, scale_factor)
         self.maps = None if maps_dir is None else MapsFolder(maps_dir)
         self.depth_scale = float(depth_scale)
-        self.has_maps = self.maps is not None and all(self.maps.has("depth", self._stem(i)) for i in range(len(self)))
 
     def _stem(self, idx: int) -> str:
         """The key of image idx in the maps folder."""
