@@ -4,7 +4,7 @@ relatively), an F-score-vs-threshold plot and per-mesh renderings coloured by er
 Error colours: the fixed colour map ``viridis`` from 0 (dark blue) to a fixed clamp of
 ``ERROR_CLAMP_FACTOR`` x threshold (yellow; larger errors stay yellow); surfaces that no camera
 saw (with ``--cull-to-views``) are light grey. Each mesh gets one picture of two rows seen from the
-same fixed viewpoints around the reference's bounding box (``mesh_render.orbit_views``):
+same fixed viewpoints around the reference's bounding box (``render.orbit_views``):
 the top row is the evaluated mesh coloured by each vertex's distance to the reference surface
 (accuracy side), the bottom row the reference coloured by each visible point's distance to the
 evaluated mesh (completion side). Back faces are culled so that rooms show their inside.
