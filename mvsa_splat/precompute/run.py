@@ -427,12 +427,11 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from mvsa.checkpoint import CheckpointError
     from mvsa.frames import SourceSelectionError
     from mvsa.config import MVSAInputError
-    from mvsa.planesweep import PlaneSweepInputError
     from mvsa_splat.captures import CaptureError
     from mvsa_splat.precompute.estimator import FrameImageError
 
     return (PrecomputeInputError, pio.IndexFileError, pio.MapFileError, CheckpointError, SourceSelectionError,
-            MVSAInputError, PlaneSweepInputError, CaptureError, FrameImageError)
+            MVSAInputError, CaptureError, FrameImageError)  # MVSAInputError covers the plane sweep's
 
 
 def main(argv: list[str] | None = None, prog: str = "mvsa_splat precompute") -> PrecomputeSummary | None:

@@ -226,11 +226,12 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
 
     config: MVSADatamanagerConfig
 
-    @property
-    def maps_dir(self) -> Path:
+    @cached_property
+    def maps(self) -> MapsFolder:
+        """--pipeline.datamanager.mvsa-dir, or the capture's default maps folder (DATA/mvsa)."""
         if self.config.mvsa_dir is not None:
-            return Path(self.config.mvsa_dir)
-        return MapsFolder.of_capture(capture_root(Path(self.config.dataparser.data))).root
+            return MapsFolder(Path(self.config.mvsa_dir))
+        return MapsFolder.of_capture(capture_root(Path(self.config.dataparser.data)))
 
     @cached_property
     def depth_scale(self) -> float:
@@ -243,11 +244,11 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
     def _make_dataset(self, outputs: DataparserOutputs) -> MVSADataset:
         """A dataset that attaches the maps where they exist (not to distorted cameras: nerfstudio
         undistorts and crops their images, so the maps would no longer line up)."""
-        attach = self.maps_dir.is_dir() and not cameras_distorted(outputs.cameras)
+        attach = self.maps.root.is_dir() and not cameras_distorted(outputs.cameras)
         return MVSADataset(
             dataparser_outputs=outputs,
             scale_factor=self.config.camera_res_scale_factor,
-            maps_dir=self.maps_dir if attach else None,
+            maps_dir=self.maps.root if attach else None,
             depth_scale=self.depth_scale if attach else 1.0,  # no maps: no capture to read
         )
 
@@ -255,7 +256,7 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
         """The training dataset, its metadata saying which views have maps (MAPS_COVERAGE_KEY): the
         model, which alone knows whether it needs them, checks that before training starts."""
         dataset = self._make_dataset(self.train_dataparser_outputs)
-        folder = MapsFolder(self.maps_dir)
+        folder = self.maps
         stems = [Path(name).stem for name in dataset.image_filenames]
         dataset.metadata[MAPS_COVERAGE_KEY] = MapsCoverage(
             folder=folder.root,
