@@ -207,6 +207,48 @@ def test_maps_arrive_in_nerfstudio_units_and_the_render_frame(captures):
     assert cos.median() > math.cos(math.radians(8.0))
 
 
+def test_oracle_outliers_are_blobs_of_wrong_depth_with_low_confidence(captures, tmp_path):
+    """outlier_fraction of the valid pixels, in blobs (not single pixels), get a gross depth error
+    (x [0.7, 0.9] or [1.1, 1.4]) and a confidence in [0, 0.2]; the rest keep confidence 1."""
+    import numpy as np
+
+    from mvsa_splat.captures.synthetic.map_errors import outlier_blobs
+    from mvsa_splat.precompute.maps_folder import MapsFolder
+    from mvsa_splat.splat.datamanager import write_maps_from_ground_truth
+
+    root = captures["plain"]
+    maps = MapsFolder(write_maps_from_ground_truth(root, 0.03, 3.0, seed=4, output=tmp_path / "oracle", outlier_fraction=0.03))
+    assert maps.read_index()["outlier_fraction"] == 0.03
+    wrong_all, valid_all, neighboured = [], [], []
+    for stem in maps.stems():
+        truth = np.load(root / "ground_truth" / "depth" / f"{stem}.npy")  # [H, W]
+        depth, confidence = maps.load_depth(stem), maps.load_confidence(stem, truth.shape)
+        valid = truth > 0
+        wrong = valid & (confidence < 0.5)
+        ratio = depth[valid] / truth[valid]
+        assert np.all((confidence[wrong] >= 0.0) & (confidence[wrong] <= 0.2))
+        assert np.all(confidence[valid & ~wrong] == 1.0) and np.all(confidence[~valid] == 0.0)
+        gross = np.abs(depth[wrong] / truth[wrong] - 1.0)
+        assert np.all((gross >= 0.1 - 1e-5) & (gross <= 0.4 + 1e-5))
+        assert np.median(np.abs(ratio[~wrong[valid]] - 1.0)) < 0.05
+        padded = np.pad(wrong, 1)
+        four = padded[:-2, 1:-1] | padded[2:, 1:-1] | padded[1:-1, :-2] | padded[1:-1, 2:]
+        neighboured.append(four[wrong])
+        wrong_all.append(wrong.sum())
+        valid_all.append(valid.sum())
+    fraction = sum(wrong_all) / sum(valid_all)
+    assert 0.015 < fraction < 0.045, fraction  # ~40 blobs in these tiny views: a loose bound
+    assert np.concatenate(neighboured).mean() > 0.9  # blobs, not salt-and-pepper
+    # many blobs (~1400, std of the fraction ~0.001): the fraction of the valid pixels is met closely
+    valid = np.zeros((960, 1280), bool)
+    valid[:, :640] = True
+    mask, factor = outlier_blobs(valid, 0.03, np.random.default_rng(0))
+    assert not mask[~valid].any() and np.all(factor[~mask] == 1.0)
+    assert abs(mask[valid].mean() - 0.03) < 0.004
+    with pytest.raises(ValueError, match="outlier_fraction"):
+        write_maps_from_ground_truth(root, output=tmp_path / "bad", outlier_fraction=1.5)
+
+
 def test_depth_scale_follows_the_poses_also_with_applied_scale(captures, tmp_path):
     """Capture units -> nerfstudio units is the factor between the capture's camera baselines and
     nerfstudio's, also when transforms.json carries an `applied_scale` (which nerfstudio folds

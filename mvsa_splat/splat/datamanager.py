@@ -284,6 +284,7 @@ def write_maps_from_ground_truth(
     normal_noise_deg: float = 0.0,
     seed: int = 0,
     output: Optional[Path] = None,
+    outlier_fraction: float = 0.0,
 ) -> Path:
     """Write oracle "precomputed" maps (the precompute layout) from a synthetic capture's ground
     truth, optionally with MVSA-like errors; returns the maps folder (default CAPTURE/mvsa).
@@ -291,9 +292,17 @@ def write_maps_from_ground_truth(
     Depth is multiplied by ``1 + e`` where ``e`` has std ``relative_noise``, half of its variance
     smooth over the image (a bilinear 8 x 6 field, like a multi-view depth's low-frequency bias) and
     half per pixel; normals get isotropic noise of about ``normal_noise_deg`` degrees per pixel;
-    confidence is 1 where the true depth is valid. For tests and benchmarks.
+    confidence is 1 where the true depth is valid. ``outlier_fraction`` of the valid pixels, in
+    blobs of ~13 pixels (:func:`~mvsa_splat.captures.synthetic.map_errors.outlier_blobs`), get a
+    gross error as a failed match leaves it: the true depth x one factor per blob in [0.7, 0.9] or
+    [1.1, 1.4], and a low confidence, uniform in [0, 0.2] per pixel; the smooth noise keeps
+    confidence 1 (a network cannot see its own low-frequency bias). For tests and benchmarks.
     """
     from mvsa_splat.captures.ground_truth import read_ground_truth
+    from mvsa_splat.captures.synthetic.map_errors import outlier_blobs
+
+    if not 0.0 <= outlier_fraction < 1.0:
+        raise ValueError(f"write_maps_from_ground_truth: outlier_fraction={outlier_fraction} must be in [0, 1)")
 
     root = capture_root(Path(capture))
     truth = read_ground_truth(root)
@@ -316,13 +325,20 @@ def write_maps_from_ground_truth(
         noisy_normals = normals + jitter * valid[..., None]
         noisy_normals /= np.maximum(np.linalg.norm(noisy_normals, axis=-1, keepdims=True), 1e-12)
         noisy_normals = np.where(valid[..., None], noisy_normals, 0.0).astype(np.float32)
+        confidence = valid.astype(np.float32)  # [H, W]
+        if outlier_fraction > 0:  # drawn last: without outliers, the noise is what it always was
+            wrong, factor = outlier_blobs(valid, outlier_fraction, rng)  # [H, W] bool, [H, W]
+            noisy_depth = np.where(wrong, depth * factor, noisy_depth).astype(np.float32)
+            low = rng.uniform(0.0, 0.2, size=(height, width)).astype(np.float32)
+            confidence = np.where(wrong, low, confidence)
         maps.save_depth(stem, noisy_depth)
         maps.save_normal(stem, noisy_normals, np.float32)
-        maps.save_confidence(stem, valid.astype(np.float32))
+        maps.save_confidence(stem, confidence)
     index = {
         "model": "ground_truth",
         "relative_noise": relative_noise,
         "normal_noise_deg": normal_noise_deg,
+        "outlier_fraction": outlier_fraction,
         "seed": seed,
         "frames": stems,
         "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
