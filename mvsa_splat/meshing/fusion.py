@@ -16,7 +16,9 @@ Scale-free defaults (`fusion_params`): the paper fuses with 4 cm voxels, a trunc
 and a 3.5 m maximum depth at metric scale. With a known ``metres_per_unit`` these are converted to
 capture units; otherwise they are derived from the median valid depth ``m`` of the first views:
 voxel = m / 50, max depth = 1.75 m (the paper's values for ScanNet's typical 2 m median depth), so
-scaling a scene by s scales every default by s.
+scaling a scene by s scales every default by s. `mvsa_splat mesh` takes these statistics from
+the filtered, confident surface of all views instead (`mvsa_splat.meshing.consistency`), with the
+max depth at 1.2 x its 98 % depth quantile.
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ PAPER_MAX_DEPTH_M = 3.5
 TRUNC_VOXELS = 3.0
 MEDIAN_DEPTH_PER_VOXEL = 50.0
 MAX_DEPTH_PER_MEDIAN = 1.75
+MAX_DEPTH_PER_FAR = 1.2
+"""Max depth over the far (98 %) quantile of the surface depths: the last 2 % of the surface is fused too."""
 PEEK_VIEWS = 5
 
 
@@ -58,6 +62,8 @@ class DepthView:
     """Optional [h, w, 3] uint8 colours (resized to the depth's size)."""
     name: str = ""
     """For messages."""
+    confidence: np.ndarray | None = None
+    """Optional [H, W] confidence in [0, 1] of the depth (precomputed maps)."""
 
 
 @dataclass
@@ -93,8 +99,11 @@ def fusion_params(
     max_depth: float | None = None,
     metres_per_unit: float | None = None,
     median_depth: float | None = None,
+    far_depth: float | None = None,
 ) -> FusionParams:
-    """Fill in the parameters not given (see the module docstring for the rules)."""
+    """Fill in the parameters not given (see the module docstring for the rules); with ``far_depth``
+    (a high quantile of the surface depths) the default max depth is MAX_DEPTH_PER_FAR x far_depth
+    instead of MAX_DEPTH_PER_MEDIAN x median_depth."""
     if voxel_size is not None and max_depth is not None:
         how = "given"
         voxel, far = voxel_size, max_depth
@@ -105,7 +114,11 @@ def fusion_params(
     elif median_depth is not None and np.isfinite(median_depth) and median_depth > 0:
         how = f"median depth {median_depth:.4g}"
         voxel = voxel_size if voxel_size is not None else median_depth / MEDIAN_DEPTH_PER_VOXEL
-        far = max_depth if max_depth is not None else MAX_DEPTH_PER_MEDIAN * median_depth
+        if far_depth is not None and np.isfinite(far_depth) and far_depth > 0:
+            how += f", far depth {far_depth:.4g}"
+            far = max_depth if max_depth is not None else MAX_DEPTH_PER_FAR * far_depth
+        else:
+            far = max_depth if max_depth is not None else MAX_DEPTH_PER_MEDIAN * median_depth
     else:
         raise FusionError("cannot choose fusion parameters: no valid depth and no voxel size / max depth / metres per unit")
     trunc = sdf_trunc if sdf_trunc is not None else TRUNC_VOXELS * voxel
@@ -172,13 +185,16 @@ def _colour_for(view: DepthView, height: int, width: int) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
-def remove_small_clusters(mesh: o3d.geometry.TriangleMesh, min_fraction: float) -> o3d.geometry.TriangleMesh:
-    """Drop connected pieces holding fewer than ``min_fraction`` of all triangles (in place)."""
-    if min_fraction <= 0 or len(mesh.triangles) == 0:
+def remove_small_clusters(
+    mesh: o3d.geometry.TriangleMesh, min_fraction: float, min_triangles: int = 0
+) -> o3d.geometry.TriangleMesh:
+    """Drop connected pieces holding fewer than ``min_fraction`` of all triangles or fewer than
+    ``min_triangles`` triangles (in place)."""
+    if (min_fraction <= 0 and min_triangles <= 0) or len(mesh.triangles) == 0:
         return mesh
     cluster_of, cluster_sizes, _ = mesh.cluster_connected_triangles()
     cluster_of, cluster_sizes = np.asarray(cluster_of), np.asarray(cluster_sizes)
-    small = cluster_sizes[cluster_of] < min_fraction * len(cluster_of)
+    small = cluster_sizes[cluster_of] < max(min_fraction * len(cluster_of), float(min_triangles))
     mesh.remove_triangles_by_mask(small)
     mesh.remove_unreferenced_vertices()
     return mesh
@@ -191,14 +207,15 @@ def fuse_depths_tsdf(
     max_depth: float | None = None,
     metres_per_unit: float | None = None,
     min_cluster_fraction: float = 0.002,
+    min_cluster_triangles: int = 0,
     progress: Callable[[int], None] | None = None,
     log: Callable[[str], None] | None = print,
 ) -> o3d.geometry.TriangleMesh:
     """TSDF-fuse depth maps (Open3D ScalableTSDFVolume) into a triangle mesh in the poses' frame.
 
     Parameters left as None get the scale-free defaults of `fusion_params`. Connected pieces with
-    fewer than ``min_cluster_fraction`` of the triangles are removed. ``progress(i)`` is called
-    after each view. Vertex colours come from the images (light grey when none are given).
+    fewer than ``min_cluster_fraction`` of the triangles (or than ``min_cluster_triangles``) are
+    removed. ``progress(i)`` is called after each view. Vertex colours come from the images (light grey when none are given).
     """
     params, stream = resolve_params(views, voxel_size, sdf_trunc, max_depth, metres_per_unit, log)
     volume = o3d.pipelines.integration.ScalableTSDFVolume(
@@ -226,7 +243,7 @@ def fuse_depths_tsdf(
     if fused == 0:
         raise FusionError(f"no view has valid depth below max depth {params.max_depth:.4g}; check the depth units")
     mesh = volume.extract_triangle_mesh()
-    remove_small_clusters(mesh, min_cluster_fraction)
+    remove_small_clusters(mesh, min_cluster_fraction, min_cluster_triangles)
     if len(mesh.triangles) == 0:
         raise FusionError(
             f"TSDF fusion produced an empty mesh (voxel {params.voxel_size:.4g}, max depth {params.max_depth:.4g}); "
@@ -270,6 +287,7 @@ def poisson_from_depths(
     max_points_per_view: int = 50_000,
     max_points: int = 4_000_000,
     min_cluster_fraction: float = 0.002,
+    min_cluster_triangles: int = 0,
     seed: int = 0,
     threads: int = 1,
     progress: Callable[[int], None] | None = None,
@@ -314,7 +332,7 @@ def poisson_from_depths(
     trim = 2.0 * params.voxel_size if trim_distance is None else trim_distance
     distance, _ = cKDTree(points).query(np.asarray(mesh.vertices), k=1)
     mesh.remove_vertices_by_mask(drop | (distance > trim))
-    remove_small_clusters(mesh, min_cluster_fraction)
+    remove_small_clusters(mesh, min_cluster_fraction, min_cluster_triangles)
     if len(mesh.triangles) == 0:
         raise FusionError("Poisson reconstruction produced an empty mesh after trimming")
     mesh.compute_vertex_normals()
@@ -350,7 +368,7 @@ def iter_precomputed_views(
     ``capture`` is a `Capture` or a path ``load_capture`` reads; ``mvsa_dir`` defaults to
     ``CAPTURE/mvsa``. The depth maps refer to the undistorted pinhole camera (``undistorted_K``),
     rescaled to the depth's resolution. Pixels with confidence below ``min_confidence`` are dropped
-    (when confidence maps exist). Frames without a depth file are skipped; none at all is an error.
+    (when confidence maps exist); the confidence map, when there is one, rides along in the view. Frames without a depth file are skipped; none at all is an error.
     Every ``every``-th frame is used.
     """
     import cv2
@@ -371,8 +389,8 @@ def iter_precomputed_views(
         if not maps.has("depth", frame.stem):
             continue
         depth = maps.load_depth(frame.stem)  # [H, W]
-        confidence = maps.load_confidence(frame.stem, depth.shape) if min_confidence > 0 else None
-        if confidence is not None:
+        confidence = maps.load_confidence(frame.stem, depth.shape)  # [H, W] or None
+        if confidence is not None and min_confidence > 0:
             depth = np.where(confidence >= min_confidence, depth, 0.0).astype(np.float32)
         image = None
         if with_images:
@@ -382,6 +400,6 @@ def iter_precomputed_views(
             image, _ = undistort_frame(frame, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         K = resize_intrinsics(undistorted_K(frame), (frame.height, frame.width), depth.shape)
         found += 1
-        yield DepthView(depth, K, frame.world_T_cam, image, frame.stem)
+        yield DepthView(depth, K, frame.world_T_cam, image, frame.stem, confidence)
     if found == 0:
         raise FusionError(f"{maps.root / 'depth'}: no depth file matches a frame of the capture {capture.root}")

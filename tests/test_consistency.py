@@ -1,0 +1,132 @@
+"""The multi-view consistency filter and the surface-based fusion defaults, on analytic depth maps
+of a square plane seen from five cameras (one with a planted floater, one with a far background)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mvsa.camera import camera_rays, resize_intrinsics
+from mvsa.geometry import look_at
+from mvsa_splat.meshing.consistency import (
+    ConsistencyError,
+    ConsistencySettings,
+    filter_consistent,
+    prior_where_agreeing,
+    surface_fusion_params,
+)
+from mvsa_splat.meshing.fusion import DepthView
+
+WIDTH, HEIGHT = 64, 48
+K = np.array([[50.0, 0.0, WIDTH / 2], [0.0, 50.0, HEIGHT / 2], [0.0, 0.0, 1.0]])
+PLANE_HALF_SIZE = 1.2  # the plane z = 0, |x|, |y| <= 1.2; the cameras see past its edges
+
+
+def plane_depth(world_T_cam: np.ndarray, K_view: np.ndarray, height: int, width: int) -> np.ndarray:
+    """[H, W] z-depth of the square plane, 0 where a ray misses it."""
+    rays = camera_rays(K_view, height, width) @ world_T_cam[:3, :3].T  # [H, W, 3], camera z = 1
+    origin = world_T_cam[:3, 3]
+    t = -origin[2] / rays[..., 2]  # ray parameter = z-depth, as the rays have camera z = 1
+    hit = origin + t[..., None] * rays
+    on_plane = (t > 0) & (np.abs(hit[..., 0]) <= PLANE_HALF_SIZE) & (np.abs(hit[..., 1]) <= PLANE_HALF_SIZE)
+    return np.where(on_plane, t, 0.0).astype(np.float32)
+
+
+def plane_views(count: int = 5, half_resolution: tuple[int, ...] = ()) -> list[DepthView]:
+    views = []
+    for i in range(count):
+        angle = 2 * np.pi * i / count
+        eye = np.array([0.5 * np.cos(angle), 0.5 * np.sin(angle), 3.0 + 0.1 * i])
+        pose = look_at(eye, np.array([0.1 * np.cos(angle), 0.0, 0.0]), up=(0.0, 1.0, 0.0))
+        height, width = (HEIGHT // 2, WIDTH // 2) if i in half_resolution else (HEIGHT, WIDTH)
+        K_view = resize_intrinsics(K, (HEIGHT, WIDTH), (height, width))
+        views.append(DepthView(plane_depth(pose, K_view, height, width), K_view, pose, name=f"view {i}"))
+    return views
+
+
+def plant_floater(view: DepthView, radius: float = 6.0) -> np.ndarray:
+    """A blob at 60 % of the plane's depth around the image centre; returns its [H, W] mask."""
+    rows, cols = np.mgrid[:HEIGHT, :WIDTH]
+    blob = (rows - HEIGHT / 2) ** 2 + (cols - WIDTH / 2) ** 2 <= radius**2
+    assert (view.depth[blob] > 0).all()
+    view.depth[blob] *= 0.6
+    return blob
+
+
+def test_the_filter_removes_a_floater_and_keeps_the_surface():
+    views = plane_views()
+    floater = plant_floater(views[0])
+    kept, stats = filter_consistent(views, ConsistencySettings(min_views=2))
+    assert not (kept[0].depth[floater] > 0).any(), "floater pixels survived"
+    surface = [(v.depth > 0) & ~(floater if i == 0 else False) for i, v in enumerate(views)]
+    kept_surface = sum(int(((k.depth > 0) & s).sum()) for k, s in zip(kept, surface))
+    total_surface = sum(int(s.sum()) for s in surface)
+    print(f"kept {kept_surface / total_surface:.3f} of the surface; removed {stats['removed_pixels']} pixels")
+    assert kept_surface >= 0.95 * total_surface
+    for before, after, mask in zip(views, kept, surface):  # kept pixels keep their depth
+        np.testing.assert_array_equal(after.depth[after.depth > 0], before.depth[after.depth > 0])
+    assert stats["removed_pixels"] == stats["valid_pixels"] - sum(int((k.depth > 0).sum()) for k in kept)
+
+
+def test_the_filter_handles_views_at_different_resolutions():
+    views = plane_views(half_resolution=(1, 3))
+    kept, _ = filter_consistent(views, ConsistencySettings(min_views=2))
+    for before, after in zip(views, kept):
+        assert (after.depth > 0).sum() >= 0.95 * (before.depth > 0).sum(), after.name
+
+
+def test_zero_consistency_views_removes_nothing():
+    views = plane_views()
+    plant_floater(views[0])
+    kept, stats = filter_consistent(views, ConsistencySettings(min_views=0))
+    assert stats["removed_pixels"] == 0
+    for before, after in zip(views, kept):
+        np.testing.assert_array_equal(after.depth, before.depth)
+
+
+def test_defaults_come_from_the_surface_not_a_far_background():
+    clean = plane_views()
+    with_background = plane_views()
+    background = with_background[4].depth == 0
+    with_background[4].depth[background] = 10.0 * float(np.median(clean[4].depth[clean[4].depth > 0]))
+    settings = ConsistencySettings(min_views=2)
+    params, stats = surface_fusion_params(filter_consistent(clean, settings)[0], None, None, None, None)
+    params_bg, stats_bg = surface_fusion_params(filter_consistent(with_background, settings)[0], None, None, None, None)
+    assert params_bg.voxel_size == pytest.approx(params.voxel_size, rel=1e-6)
+    assert params_bg.max_depth == pytest.approx(params.max_depth, rel=1e-6)
+    assert stats_bg["surface_pixels"] == stats["surface_pixels"]
+    assert 3.0 < params.max_depth < 5.0  # the plane lies 3.0-3.4 in front of the cameras
+    # unfiltered, the background moves the max depth: the filter is what protects the defaults
+    unfiltered, _ = surface_fusion_params(with_background, None, None, None, None)
+    assert unfiltered.max_depth > 2 * params.max_depth
+
+
+def test_confident_pixels_only_set_the_defaults():
+    views = plane_views()
+    far = views[2].depth > 0
+    views[2].depth[far] *= 10.0  # a wrong map, but the precompute said so
+    views[2].confidence = np.where(far, 0.1, 1.0).astype(np.float32)
+    params, _ = surface_fusion_params(views, None, None, None, None)
+    assert params.max_depth < 5.0
+    metric, _ = surface_fusion_params(views, None, None, None, metres_per_unit=1.0)
+    assert metric.voxel_size == pytest.approx(0.04) and metric.max_depth == pytest.approx(3.5)
+
+
+def test_prior_replaces_the_splat_only_where_they_agree():
+    splat = np.array([[2.0, 2.0, 0.0, 3.0]], np.float32)
+    prior = np.array([[2.02, 2.5, 2.0, 0.0]], np.float32)
+    fused, used = prior_where_agreeing(splat, prior, relative_tolerance=0.02)
+    np.testing.assert_allclose(fused, [[2.02, 2.0, 0.0, 3.0]])
+    assert used == 1
+    with pytest.raises(ValueError, match="resize the prior"):
+        prior_where_agreeing(splat, prior[:, :3], 0.02)
+
+
+def test_bad_settings_are_named():
+    views = plane_views(count=2)
+    with pytest.raises(ConsistencyError, match="needs at least 3 views"):
+        filter_consistent(views, ConsistencySettings(min_views=2))
+    with pytest.raises(ConsistencyError, match="--consistency-neighbours"):
+        filter_consistent(plane_views(), ConsistencySettings(min_views=3, neighbours=2))
+    with pytest.raises(ConsistencyError, match="--consistency-views"):
+        filter_consistent(views, ConsistencySettings(min_views=-1))
