@@ -29,6 +29,7 @@ from typing import Callable, Dict, Iterator, List, Literal, Optional, Tuple, Typ
 import torch
 import torch.nn.functional as F
 from nerfstudio.cameras.cameras import Cameras
+from nerfstudio.engine.callbacks import TrainingCallback, TrainingCallbackAttributes, TrainingCallbackLocation
 from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoModelConfig
 
 from mvsa.camera import flip_opencv_opengl
@@ -37,6 +38,7 @@ from mvsa_splat.raster import tiles
 from mvsa_splat.raster.project import sh_colors
 from mvsa_splat.raster.select import get_rasterization, gsplat_cuda_works
 from mvsa_splat.splat import losses
+from mvsa_splat.splat import pruning
 from mvsa_splat.splat.datamanager import (
     MAP_KEYS,
     MAPS_COVERAGE_KEY,
@@ -79,6 +81,8 @@ class MVSASplatfactoModelConfig(SplatfactoModelConfig):
     """Mean over Gaussians of the smallest scale (nerfstudio units), as the official regsplatfacto."""
     confidence: losses.ConfidenceConfig = field(default_factory=losses.loss_default("confidence"))
     """Which pixels of the MVSA maps the image terms use (all are also limited to valid MVSA depth)."""
+    prior_prune: pruning.PriorPruneConfig = field(default_factory=pruning.PriorPruneConfig)
+    """Prior-aware pruning: remove Gaussians in front of a confident MVSA depth in every view that sees them."""
 
 
 def viewmat_from_c2w(camera_to_worlds: torch.Tensor) -> torch.Tensor:
@@ -421,6 +425,28 @@ class MVSASplatfactoModel(SplatfactoModel):
                 rel = (outputs["depth"][..., 0][valid] - prior[valid]).abs() / prior[valid]
                 metrics["mvsa_depth_abs_rel"] = float(rel.mean())
         return metrics, images
+
+    # --------------------------------------------------------------- prior-aware pruning
+
+    def get_training_callbacks(self, training_callback_attributes: TrainingCallbackAttributes) -> List[TrainingCallback]:
+        """Splatfacto's callbacks, then (regularising, pruning on) the prior-aware pruning after its refinement."""
+        callbacks = super().get_training_callbacks(training_callback_attributes)
+        if self.config.regularise and self.config.prior_prune.every > 0:
+            datamanager = training_callback_attributes.pipeline.datamanager
+            callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.prune_floaters, args=[datamanager]))
+        return callbacks
+
+    def prune_floaters(self, datamanager, step: int) -> int:
+        """At the pruning steps: remove the Gaussians in front of the training views' MVSA depth
+        (mvsa_splat.splat.pruning); returns how many."""
+        if not self.config.prior_prune.due(step):
+            return 0
+        if "_prune_views" not in self.__dict__:  # fixed priors and cameras (the camera optimiser is off by default)
+            self._prune_views = pruning.prior_views_of(datamanager, viewmat_from_c2w, self.config.prior_prune.max_views, self.device)
+        if self._prune_views is None:  # no training view has maps: nothing to compare with
+            return 0
+        return pruning.prune_floaters(self.gauss_params, self.optimizers, self.strategy_state, self._prune_views, self.config.prior_prune, step)
+
 
 
 __all__ = ["MVSASplatfactoModel", "MVSASplatfactoModelConfig", "MAP_KEYS", "viewmat_from_c2w", "evaluate_sh"]
