@@ -28,6 +28,11 @@ flatten:
   start: 0
   ramp: 0
 
+opacity:
+  weight: 0.01
+  start: 0
+  ramp: 100
+
 confidence:
   threshold: 0.0
   soft: true

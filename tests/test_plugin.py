@@ -152,7 +152,7 @@ def test_loss_terms_are_computed_once_whichever_of_metrics_and_losses_comes_firs
     losses_first = model.get_loss_dict(outputs, batch)
     metrics_second = model.get_metrics_dict(outputs, batch)
     assert len(calls) == 2
-    terms = ("depth", "normal", "depth_normal", "flatten")
+    terms = ("depth", "normal", "depth_normal", "flatten", "opacity")
     for name in terms:
         loss, metric = losses_second[f"{name}_loss"], metrics_first[f"mvsa/{name}"]
         assert loss.requires_grad and not metric.requires_grad
@@ -290,7 +290,7 @@ def test_scaled_capture_gives_the_same_losses(captures):
     (idx1, depth1, train1, eval1), (idx37, depth37, train37, eval37) = results["plain"], results["scaled"]
     assert idx1 == idx37
     assert torch.allclose(depth1, depth37, rtol=1e-4, atol=1e-6)
-    assert set(train1) == {"depth", "normal", "depth_normal", "flatten"}
+    assert set(train1) == {"depth", "normal", "depth_normal", "flatten", "opacity"}
     for name in train1:
         assert train37[name].item() == pytest.approx(train1[name].item(), rel=2e-3), name
         assert eval37[name].item() == pytest.approx(eval1[name].item(), rel=2e-3), name
@@ -318,7 +318,7 @@ def test_a_training_step_logs_each_term_and_moves_gaussians(captures):
         callback.run_callback_at_location(0, TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
     optimizers.zero_grad_all()
     _, loss_dict, metrics = pipeline.get_train_loss_dict(step=0)
-    for name in ("depth", "normal", "depth_normal", "flatten"):
+    for name in ("depth", "normal", "depth_normal", "flatten", "opacity"):
         assert float(loss_dict[f"{name}_loss"].detach()) > 0 and float(metrics[f"mvsa/{name}"]) > 0, name
         assert loss_dict[f"{name}_loss"].requires_grad and not metrics[f"mvsa/{name}"].requires_grad
     functools.reduce(torch.add, loss_dict.values()).backward()
@@ -409,5 +409,5 @@ def test_ns_train_runs_on_cpu_and_saves_a_checkpoint(captures, tmp_path):
     events = EventAccumulator(str(run))
     events.Reload()
     tags = set(events.Tags()["scalars"])
-    for name in ("depth", "normal", "depth_normal", "flatten"):
+    for name in ("depth", "normal", "depth_normal", "flatten", "opacity"):
         assert f"Train Loss Dict/{name}_loss" in tags and f"Train Metrics Dict/mvsa/{name}" in tags

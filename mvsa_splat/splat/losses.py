@@ -1,4 +1,5 @@
-"""Geometry regularisers of mvsa-splatfacto: depth, normal, depth-normal consistency, flattening.
+"""Geometry regularisers of mvsa-splatfacto: depth, normal, depth-normal consistency, flattening,
+opacity entropy.
 
 Pure functions on one image (no nerfstudio): scalar maps are ``[H, W]``, normal maps ``[3, H, W]``
 (channels first, as ``mvsa.geometry.normals_from_depth``: on a CPU, reductions over a trailing
@@ -88,6 +89,7 @@ LOSS_TERM_CONFIGS: dict[str, type] = {
     "normal": TermConfig,
     "depth_normal": DepthNormalTermConfig,
     "flatten": TermConfig,
+    "opacity": TermConfig,
     "confidence": ConfidenceConfig,
 }
 """The sections of configs/splat_losses.yaml and the config class each fills."""
@@ -253,7 +255,7 @@ def depth_normal_loss(
     return weighted_mean(normal_error(depth_normal, prior_normal), w)
 
 
-def _camera_rays_chw(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
+def camera_rays_chw(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """``mvsa.camera.camera_rays`` of K [3, 3] channels first, [3, H, W] (z = 1), cached: the
     training loop asks for the same few cameras every step."""
     return _cached_rays(tuple(K.detach().flatten().tolist()), height, width, K.dtype, str(K.device))
@@ -289,7 +291,7 @@ def normals_from_rendered_depth(depth: torch.Tensor, K: torch.Tensor) -> torch.T
     depth is valid everywhere, so this leaner version suffices in the training loop.)
     K [3, 3] at the depth's resolution, +0.5 pixel centres."""
     height, width = depth.shape
-    points = depth[None] * _camera_rays_chw(K.to(depth.dtype), height, width)  # [3, H, W]
+    points = depth[None] * camera_rays_chw(K.to(depth.dtype), height, width)  # [3, H, W]
     along_u = _one_sided_tangent(points, 2)
     along_v = _one_sided_tangent(points, 1)
     normals = cross(along_v, along_u)  # x right, y down: v x u faces the camera
@@ -329,3 +331,15 @@ def gaussian_normals(
     with torch.no_grad():
         facing = 1.0 - 2.0 * ((normal_cam * mean_cam).sum(dim=-1, keepdim=True) > 0).to(normal_cam.dtype)
     return normal_cam * facing
+
+
+def opacity_entropy_loss(opacity_logits: torch.Tensor) -> torch.Tensor:
+    """Mean over Gaussians of the binary entropy (nats) of their opacities sigmoid(logits), logits
+    [N, 1] or [N] (Splatfacto stores logits): 0 at opacities 0 and 1, ln 2 at 0.5; its gradient
+    pushes every opacity away from 0.5 towards the nearer of 0 and 1 (floaters fade, surfaces
+    become opaque). Written in |x| (H is even), softplus(-|x|) + |x| sigmoid(-|x|): two positive
+    terms, no cancellation for large logits."""
+    if opacity_logits.numel() == 0:
+        return opacity_logits.sum()
+    magnitude = opacity_logits.abs()
+    return (F.softplus(-magnitude) + magnitude * torch.sigmoid(-magnitude)).mean()

@@ -5,10 +5,14 @@ What it changes in nerfstudio's SplatfactoModel (1.1.5, gsplat 1.4):
   PyTorch, tile-based) elsewhere (``--pipeline.model.rasterizer``);
 - does itself what Splatfacto hard-codes with ``.cuda()`` (seed-point colours, intrinsics), in this
   subclass only, and builds the view matrix without ``torch.compile`` (slow to compile on CPUs);
-- renders colour, expected depth (``RGB+ED``) and the Gaussian normals (shortest scale axis,
-  facing the camera, OpenCV camera frame) in *one* rasterisation: the SH colours are evaluated
-  first and the normals ride along as three extra colour channels;
-- adds the depth, normal, depth-normal (VCR-GauS weighted) and flattening terms of
+- renders colour, expected depth (``RGB+ED``), the Gaussian normals (shortest scale axis,
+  facing the camera, OpenCV camera frame) and their plane distances in *one* rasterisation: the
+  SH colours are evaluated first and the rest ride along as extra colour channels; from them the
+  "surface_depth" output (``--pipeline.model.surface-depth``: PGSR's planar depth, or expected;
+  ``mvsa_splat.splat.surface``), which the depth terms and meshing use;
+- starts the seed points with the datamanager's seed shapes (``mvsa_seed_shapes`` in the dataset
+  metadata) instead of random rotations and nearest-neighbour spheres;
+- adds the depth, normal, depth-normal (VCR-GauS weighted), flattening and opacity-entropy terms of
   ``mvsa_splat.splat.losses``, computed once per render in ``get_loss_dict`` and logged as its own
   entry of the loss dict (weighted) and of the metrics dict (raw, detached, ``mvsa/...``), whichever
   of the two nerfstudio asks for first; refuses at set-up to regularise a capture whose training
@@ -24,7 +28,7 @@ import contextlib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Literal, Optional, Tuple, Type, Union
+from typing import Callable, Dict, Iterator, List, Literal, NamedTuple, Optional, Tuple, Type, Union
 
 import torch
 import torch.nn.functional as F
@@ -37,7 +41,7 @@ from mvsa.geometry import invert_rigid
 from mvsa_splat.raster import tiles
 from mvsa_splat.raster.project import sh_colors
 from mvsa_splat.raster.select import get_rasterization, gsplat_cuda_works
-from mvsa_splat.splat import losses
+from mvsa_splat.splat import losses, surface
 from mvsa_splat.splat import pruning
 from mvsa_splat.splat.datamanager import (
     MAP_KEYS,
@@ -48,6 +52,7 @@ from mvsa_splat.splat.datamanager import (
     nearest_resize,
     resize_maps,
 )
+from mvsa_splat.splat.surface import SurfaceDepthKind
 
 
 def masked_area_mean(mask: torch.Tensor, factor: int) -> torch.Tensor:
@@ -58,7 +63,27 @@ def masked_area_mean(mask: torch.Tensor, factor: int) -> torch.Tensor:
 GAUSSIAN_PARAMS = ("means", "quats", "scales", "opacities", "features_dc", "features_rest")
 """Splatfacto's per-Gaussian parameters (scales and opacities before exp / sigmoid)."""
 REGULARISER_TERMS = tuple(t for t, cls in losses.LOSS_TERM_CONFIGS.items() if issubclass(cls, losses.TermConfig))
-"""depth, normal, depth_normal, flatten: the terms with a weight and warm-up."""
+"""depth, normal, depth_normal, flatten, opacity: the terms with a weight and warm-up."""
+GAUSSIAN_TERMS = ("flatten", "opacity")
+"""The terms of the Gaussians' parameters alone (no render, no maps)."""
+SURFACE_TERMS = ("depth", "depth_normal")
+"""The terms of the rendered surface depth."""
+SEED_SHAPES_KEY = "mvsa_seed_shapes"
+"""Dataset metadata key of the seed points' shapes (mvsa_splat.splat.seeding.SeedShapes: quats
+[n, 4] wxyz, log_scales [n, 3]) for the first n seed points."""
+
+
+class RenderNeeds(NamedTuple):
+    """What one rasterisation carries besides the colours, and what it outputs."""
+
+    expected_depth: bool
+    """The expected depth channel (RGB+ED): outputs["depth"]."""
+    normals: bool
+    """The Gaussian normals as three colour channels: outputs["normal"]."""
+    planes: bool
+    """Their plane distances as one more channel (the planar surface depth)."""
+    surface_depth: bool
+    """outputs["surface_depth"]."""
 
 
 @dataclass
@@ -79,6 +104,13 @@ class MVSASplatfactoModelConfig(SplatfactoModelConfig):
     """L1 + (1 - cos) between the normals of the rendered depth (its gradients) and the MVSA normals."""
     flatten: losses.TermConfig = field(default_factory=losses.loss_default("flatten"))
     """Mean over Gaussians of the smallest scale (nerfstudio units), as the official regsplatfacto."""
+    opacity: losses.TermConfig = field(default_factory=losses.loss_default("opacity"))
+    """Mean binary entropy of the opacities: drives each to 0 or 1 (floaters fade, surfaces turn opaque)."""
+    surface_depth: SurfaceDepthKind = "planar"
+    """The depth of the surface ("surface_depth" output, the depth and depth-normal terms, meshing):
+    planar = PGSR's unbiased depth, where each ray meets the alpha-blended plane of the Gaussians
+    (their normals and plane distances render as extra colour channels); expected = the
+    alpha-blended Gaussian centre depth (Splatfacto's "depth", biased on tilted surfaces and edges)."""
     confidence: losses.ConfidenceConfig = field(default_factory=losses.loss_default("confidence"))
     """Which pixels of the MVSA maps the image terms use (all are also limited to valid MVSA depth)."""
     prior_prune: pruning.PriorPruneConfig = field(default_factory=pruning.PriorPruneConfig)
@@ -182,9 +214,35 @@ class MVSASplatfactoModel(SplatfactoModel):
             dc = RGB2SH(rgb) if self.config.sh_degree > 0 else torch.logit(rgb, eps=1e-10)
             self.gauss_params["features_dc"].data.copy_(dc)
             self.gauss_params["features_rest"].data.zero_()
+        self._apply_seed_shapes()
         self._last_K: Optional[torch.Tensor] = None
         if self.config.rasterize_mode not in ("antialiased", "classic"):  # Splatfacto checks it at each render
             raise ValueError(f"--pipeline.model.rasterize-mode {self.config.rasterize_mode!r}: use 'classic' or 'antialiased'")
+
+    def _apply_seed_shapes(self) -> None:
+        """Orient and size the first n Gaussians as the datamanager's seed shapes say (flat along
+        the MVSA normal, as wide as a pixel's footprint) instead of Splatfacto's random rotations and
+        nearest-neighbour spheres; nothing without shapes or with random_init (no seed points used)."""
+        shapes = self.kwargs.get("metadata", {}).get(SEED_SHAPES_KEY)
+        if shapes is None or self.config.random_init:
+            return
+        quats = torch.as_tensor(shapes.quats, dtype=torch.float32)  # [n, 4] wxyz
+        log_scales = torch.as_tensor(shapes.log_scales, dtype=torch.float32)  # [n, 3]
+        n = quats.shape[0]
+        if quats.shape != (n, 4) or log_scales.shape != (n, 3):
+            raise ValueError(
+                f"dataset metadata {SEED_SHAPES_KEY!r}: quats must be [n, 4] and log_scales [n, 3], got "
+                f"{tuple(quats.shape)} and {tuple(log_scales.shape)}; the datamanager wrote inconsistent seed shapes"
+            )
+        available = 0 if self.seed_points is None else int(self.seed_points[0].shape[0])
+        if n > available:
+            raise ValueError(
+                f"dataset metadata {SEED_SHAPES_KEY!r}: shapes for {n} seed points but the model was seeded with "
+                f"{available}; the datamanager must put the shaped points first in points3D_xyz (or drop the shapes)"
+            )
+        with torch.no_grad():
+            self.gauss_params["quats"][:n] = quats.to(self.gauss_params["quats"].device)
+            self.gauss_params["scales"][:n] = log_scales.to(self.gauss_params["scales"].device)
 
     def _refuse_training_without_maps(self) -> None:
         """Before training starts: the regularisers need maps for every training view, and the
@@ -207,16 +265,22 @@ class MVSASplatfactoModel(SplatfactoModel):
             return rasterization
         return tiles.rasterization
 
-    def _needed_renders(self) -> Tuple[bool, bool]:
-        """(expected depth, Gaussian normals): what this render must carry. Evaluation renders
-        both; training only what the regularisers active at this step use."""
-        if not self.training:
-            return True, True
+    def _needed_renders(self) -> RenderNeeds:
+        """What this render must carry: evaluation everything (the surface depth as configured);
+        training only what the regularisers active at this step use."""
         cfg = self.config
+        planar = cfg.surface_depth == "planar"
+        if not self.training:
+            return RenderNeeds(expected_depth=True, normals=True, planes=planar, surface_depth=True)
         active = {t for t in REGULARISER_TERMS if cfg.regularise and self._term_weight(t) > 0}
-        depth = cfg.output_depth_during_training or bool(active & {"depth", "depth_normal"})
+        surface_depth = bool(active & set(SURFACE_TERMS))
         normals = "normal" in active or ("depth_normal" in active and cfg.depth_normal.temperature > 0)
-        return depth or normals, normals
+        return RenderNeeds(
+            expected_depth=cfg.output_depth_during_training or (surface_depth and not planar),
+            normals=normals or (surface_depth and planar),
+            planes=surface_depth and planar,
+            surface_depth=surface_depth,
+        )
 
     def _gaussians_in_crop(self) -> Optional[Dict[str, torch.Tensor]]:
         """The Gaussians' parameters (N rows each) inside the viewer's crop box, as Splatfacto crops
@@ -243,11 +307,12 @@ class MVSASplatfactoModel(SplatfactoModel):
         camera.rescale_output_resolution(factor)
         return viewmat_from_c2w(camera_to_worlds.to(self.device)), K, width, height
 
-    def _colours(self, gaussians: Dict[str, torch.Tensor], viewmat: torch.Tensor, with_normals: bool) -> Tuple[torch.Tensor, Optional[int]]:
+    def _colours(self, gaussians: Dict[str, torch.Tensor], viewmat: torch.Tensor, with_normals: bool,
+                 with_planes: bool = False) -> Tuple[torch.Tensor, Optional[int]]:
         """(colours, sh_degree) for the rasteriser. Without normals Splatfacto's: the SH coefficients
         [N, K, 3] (sigmoid colours [N, 3] at SH degree 0). With them the colours are evaluated here
         and the Gaussian normals ride along as three more channels, [1, N, 6], so that one pass
-        renders both."""
+        renders both; with_planes adds their plane distances (surface.plane_channels), [1, N, 7]."""
         cfg = self.config
         sh_degree = min(self.step // cfg.sh_degree_interval, cfg.sh_degree) if cfg.sh_degree > 0 else None
         coeffs = torch.cat((gaussians["features_dc"][:, None, :], gaussians["features_rest"]), dim=1)  # [N, K, 3]
@@ -258,27 +323,34 @@ class MVSASplatfactoModel(SplatfactoModel):
         else:
             rgb = evaluate_sh(sh_degree, coeffs, gaussians["means"], viewmat)  # [1, N, 3]
         normals = losses.gaussian_normals(gaussians["means"], gaussians["quats"], gaussians["scales"], viewmat[0])
-        return torch.cat((rgb, normals[None]), dim=-1), None  # [1, N, 6]
+        if with_planes:
+            normals = surface.plane_channels(normals, gaussians["means"], viewmat[0])  # [N, 4]
+        return torch.cat((rgb, normals[None]), dim=-1), None  # [1, N, 6 or 7]
 
-    def _outputs(self, camera: Cameras, render: torch.Tensor, alpha: torch.Tensor, with_depth: bool, with_normals: bool) -> Dict:
-        """Splatfacto's outputs of render [1, H, W, 3 (+3 normals) (+1 expected depth)] and alpha
-        [1, H, W, 1]: rgb over the background (bilateral grid in training), depth (None without),
-        accumulation, background; plus "normal" [H, W, 3] (unit) when rendered."""
+    def _outputs(self, camera: Cameras, render: torch.Tensor, alpha: torch.Tensor, needs: RenderNeeds, K: torch.Tensor) -> Dict:
+        """Splatfacto's outputs of render [1, H, W, 3 (+3 normals (+1 plane distance)) (+1 expected
+        depth)] and alpha [1, H, W, 1]: rgb over the background (bilateral grid in training), depth
+        (None without), accumulation, background; plus "normal" [H, W, 3] (unit) and
+        "surface_depth" [H, W, 1] (0 where undefined) when rendered. K [3, 3] of the render."""
         height, width = alpha.shape[1:3]
         background = self._get_background_color()  # [3]
         rgb = torch.clamp(render[..., :3] + (1 - alpha) * background, 0.0, 1.0)  # [1, H, W, 3]
         if self.config.use_bilateral_grid and self.training and camera.metadata is not None and "cam_idx" in camera.metadata:
             rgb = self._apply_bilateral_grid(rgb, camera.metadata["cam_idx"], height, width)
-        depth = render[..., -1:] if with_depth else None  # [1, H, W, 1]
+        depth = render[..., -1:] if needs.expected_depth else None  # [1, H, W, 1]
         outputs: Dict = {
             "rgb": rgb.squeeze(0),
             "depth": torch.where(alpha > 0, depth, depth.detach().max()).squeeze(0) if depth is not None else None,
             "accumulation": alpha.squeeze(0),
             "background": background if self.training else background.expand(height, width, 3),
         }
-        if with_normals:
-            normal = losses.normalise(render[0, ..., 3:6].permute(2, 0, 1).contiguous())  # [3, H, W]
-            outputs["normal"] = normal.permute(1, 2, 0)  # [H, W, 3] (a view)
+        if needs.normals:
+            normal_sum = render[0, ..., 3:6].permute(2, 0, 1).contiguous()  # [3, H, W], alpha-weighted
+            outputs["normal"] = losses.normalise(normal_sum).permute(1, 2, 0)  # [H, W, 3] (a view)
+        if needs.surface_depth and needs.planes:
+            outputs["surface_depth"] = surface.planar_depth(normal_sum, render[0, ..., 6], alpha[0, ..., 0], K)[..., None]
+        elif needs.surface_depth:
+            outputs["surface_depth"] = surface.expected_surface_depth(depth[0, ..., 0], alpha[0, ..., 0])[..., None]
         return outputs
 
     def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
@@ -291,18 +363,18 @@ class MVSASplatfactoModel(SplatfactoModel):
             return self.get_empty_outputs(int(camera.width.item()), int(camera.height.item()), self.background_color)
         viewmat, K, width, height = self._camera_matrices(camera)
         self._last_K = K[0]  # the depth-normal term differentiates the depth with it
-        with_depth, with_normals = self._needed_renders()
-        colours, sh_degree = self._colours(gaussians, viewmat, with_normals)
+        needs = self._needed_renders()
+        colours, sh_degree = self._colours(gaussians, viewmat, needs.normals, needs.planes)
         render, alpha, self.info = self._rasterization()(
             means=gaussians["means"], quats=gaussians["quats"], scales=torch.exp(gaussians["scales"]),
             opacities=torch.sigmoid(gaussians["opacities"]).squeeze(-1), colors=colours, viewmats=viewmat, Ks=K,
             width=width, height=height, packed=False, near_plane=0.01, far_plane=1e10,
-            render_mode="RGB+ED" if with_depth else "RGB", sh_degree=sh_degree, sparse_grad=False,
+            render_mode="RGB+ED" if needs.expected_depth else "RGB", sh_degree=sh_degree, sparse_grad=False,
             absgrad=self.strategy.absgrad, rasterize_mode=self.config.rasterize_mode,
         )
         if self.training:
             self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
-        return self._outputs(camera, render, alpha, with_depth, with_normals)
+        return self._outputs(camera, render, alpha, needs, K[0])
 
     # --------------------------------------------------------------- regularisers
 
@@ -348,35 +420,43 @@ class MVSASplatfactoModel(SplatfactoModel):
 
     def regulariser_terms(self, outputs: Dict, batch: Dict, all_terms: bool = False) -> Dict[str, torch.Tensor]:
         """Raw (unweighted) regulariser values of one render: ``depth``, ``normal``,
-        ``depth_normal``, ``flatten`` — those with a non-zero current weight (all with all_terms)."""
+        ``depth_normal``, ``flatten``, ``opacity`` — those with a non-zero current weight (all with
+        all_terms). The depth terms use outputs["surface_depth"], only where it is defined."""
         wanted = [t for t in REGULARISER_TERMS if all_terms or self._term_weight(t) > 0]
         if not self.config.regularise or not wanted:
             return {}
         terms: Dict[str, torch.Tensor] = {}
         if "flatten" in wanted:
             terms["flatten"] = losses.flatten_loss(self.scales)
-        image_terms = [t for t in wanted if t != "flatten"]
+        if "opacity" in wanted:
+            terms["opacity"] = losses.opacity_entropy_loss(self.opacities)
+        image_terms = [t for t in wanted if t not in GAUSSIAN_TERMS]
         if not image_terms:
             return terms
         size = tuple(outputs["rgb"].shape[:2])
         prior_depth, prior_normal, weight = self._priors_at_render_size(batch, size)  # type: ignore[arg-type]
-        depth = outputs["depth"][..., 0]  # [H, W]
+        if "surface_depth" in outputs:
+            depth = outputs["surface_depth"][..., 0]  # [H, W]
+            # 0 = no surface there: compared with the prior it would be a (gradient-free) error
+            surface_weight = weight * (depth > 0).to(weight.dtype)
+        else:  # all_terms asked for a term this step's render does not carry
+            depth, surface_weight = None, weight
         normal = outputs.get("normal")  # rendered when a term needs it
         normal = normal.permute(2, 0, 1) if normal is not None else None  # [3, H, W]
-        if "depth" in image_terms:
+        if "depth" in image_terms and depth is not None:
             depth_cfg = self.config.depth
             image = self.get_gt_img(batch["image"])[..., :3] if depth_cfg.kind == "edge_aware_log_l1" else None
             terms["depth"] = losses.depth_loss(
-                depth, prior_depth, weight, depth_cfg.kind, image, depth_cfg.edge_gamma
+                depth, prior_depth, surface_weight, depth_cfg.kind, image, depth_cfg.edge_gamma
             )
         if "normal" in image_terms and normal is not None:
             terms["normal"] = losses.normal_loss(normal, prior_normal, weight)
-        if "depth_normal" in image_terms:
+        if "depth_normal" in image_terms and depth is not None:
             assert self._last_K is not None
             depth_normal = losses.normals_from_rendered_depth(depth, self._last_K)
             temperature = self.config.depth_normal.temperature
             terms["depth_normal"] = losses.depth_normal_loss(
-                depth_normal, prior_normal, weight, normal if temperature > 0 and normal is not None else None,
+                depth_normal, prior_normal, surface_weight, normal if temperature > 0 and normal is not None else None,
                 max(temperature, 1e-6),
             )
         return terms
@@ -414,6 +494,9 @@ class MVSASplatfactoModel(SplatfactoModel):
         if outputs.get("depth") is not None:
             depth = outputs["depth"]
             images["depth"] = depth / depth.max().clamp_min(1e-12)
+        if "surface_depth" in outputs:
+            surface_depth = outputs["surface_depth"]
+            images["surface_depth"] = surface_depth / surface_depth.max().clamp_min(1e-12)
         if "normal" in outputs:
             images["normal"] = (outputs["normal"] + 1.0) / 2.0
         maps = batch_maps(batch, self.device)
@@ -424,6 +507,11 @@ class MVSASplatfactoModel(SplatfactoModel):
             if valid.any():
                 rel = (outputs["depth"][..., 0][valid] - prior[valid]).abs() / prior[valid]
                 metrics["mvsa_depth_abs_rel"] = float(rel.mean())
+            surface_depth = outputs["surface_depth"][..., 0] if "surface_depth" in outputs else None
+            defined = valid & (surface_depth > 0) if surface_depth is not None else None
+            if defined is not None and defined.any():
+                rel = (surface_depth[defined] - prior[defined]).abs() / prior[defined]
+                metrics["mvsa_surface_depth_abs_rel"] = float(rel.mean())
         return metrics, images
 
     # --------------------------------------------------------------- prior-aware pruning
@@ -446,7 +534,6 @@ class MVSASplatfactoModel(SplatfactoModel):
         if self._prune_views is None:  # no training view has maps: nothing to compare with
             return 0
         return pruning.prune_floaters(self.gauss_params, self.optimizers, self.strategy_state, self._prune_views, self.config.prior_prune, step)
-
 
 
 __all__ = ["MVSASplatfactoModel", "MVSASplatfactoModelConfig", "MAP_KEYS", "viewmat_from_c2w", "evaluate_sh"]
