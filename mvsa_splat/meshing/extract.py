@@ -1,20 +1,28 @@
 """`mvsa_splat mesh`: a mesh from a trained Splatfacto-family model, or from precomputed MVSA depths.
 
 From a model (``--load-config outputs/.../config.yml``): every selected training view is rendered
-(colour + expected depth, masked where the accumulated alpha is low), the cameras and depths are
-taken back from nerfstudio's dataparser frame (OpenGL camera, transformed and scaled poses) to the
-capture's own frame and units (OpenCV camera, world_T_cam), and the views are fused one at a time
-with `mvsa_splat.meshing.fusion` (TSDF or Poisson). The mesh is therefore in the capture's original units
-and frame, and the sidecar ``<mesh>.json`` records what was undone.
+(colour + the model's ``surface_depth``, the planar / unbiased depth of the surface, or with
+``--depth expected`` the alpha-blended expectation; masked where the accumulated alpha is low), the
+cameras and depths are taken back from nerfstudio's dataparser frame (OpenGL camera, transformed and
+scaled poses) to the capture's own frame and units (OpenCV camera, world_T_cam).
 
-From depths (``--from-depths CAPTURE/mvsa``): the precomputed MVSA depth maps are fused directly,
-the paper's own meshing (TSDF, 4 cm voxels, 3.5 m max depth at metric scale, scaled otherwise).
+From depths (``--from-depths CAPTURE/mvsa``): the precomputed MVSA depth maps (optionally cut at
+``--min-confidence``), the paper's own meshing (TSDF, 4 cm voxels, 3.5 m max depth at metric scale).
+
+Both then keep only real surface before fusing (`mvsa_splat.meshing.consistency`): a pixel survives
+when ``--consistency-views`` of its neighbour views agree with its depth (COLMAP's fusion rule);
+``--prior agree`` fuses the run's MVSA depth where it agrees with the rendered surface; the default
+voxel size and max depth are measured on the surviving (and, for maps, confident) surface; after
+fusion, connected pieces below ``--min-component`` of the triangles are dropped. The filter needs
+every view at once, so all selected views are held in memory (per view an H x W float32 depth and
+its H x W x 3 uint8 image; plus an H x W float32 confidence for maps). The mesh is in the capture's
+original units and frame; the sidecar ``<mesh>.json`` records the settings, what was undone and how
+many pixels each filter removed.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -24,7 +32,16 @@ import tyro
 from mvsa.camera import flip_opencv_opengl
 from mvsa_splat.captures.dataparser import dataparser_map
 from mvsa_splat.captures.selection import parse_every
-from mvsa_splat.meshing.fusion import DepthView, fuse_depths_tsdf, params_dict, poisson_from_depths, resolve_params, write_mesh
+from mvsa_splat.meshing.consistency import ConsistencySettings, filter_consistent, prior_where_agreeing, surface_fusion_params
+from mvsa_splat.meshing.fusion import (
+    DepthView,
+    clean_depth,
+    fuse_depths_tsdf,
+    params_dict,
+    poisson_from_depths,
+    remove_small_clusters,
+    write_mesh,
+)
 from mvsa_splat.precompute.maps_folder import MapsFolder
 
 
@@ -42,18 +59,37 @@ class MeshConfig:
     """A `mvsa_splat precompute` output folder (CAPTURE/mvsa): fuse its depths directly instead."""
     method: Literal["tsdf", "poisson"] = "tsdf"
     """TSDF fusion (Open3D ScalableTSDFVolume) or screened Poisson on back-projected depth points."""
+    depth: Literal["surface", "expected"] = "surface"
+    """Rendered depth to fuse: the model's surface_depth (planar / unbiased), or the expected depth."""
     voxel_size: float | None = None
-    """Voxel size in capture units (default: 4 cm at metric scale, else median depth / 50)."""
+    """Voxel size in capture units (default: 4 cm at metric scale, else median surface depth / 50)."""
     sdf_trunc: float | None = None
     """TSDF truncation in capture units (default: 3 voxels)."""
     max_depth: float | None = None
-    """Depths beyond this (capture units) are ignored (default: 3.5 m at metric scale, else 1.75 x median depth)."""
+    """Depths beyond this (capture units) are ignored (default: 3.5 m at metric scale, else 1.2 x the
+    98 % quantile of the surface depths that survive the filters)."""
     views: str = "every:1"
     """Which training views to use: ``every:K`` (every K-th view) or ``all``."""
     min_alpha: float = 0.5
     """Rendered pixels whose accumulated opacity is below this carry no depth."""
     min_confidence: float = 0.0
     """With --from-depths: drop pixels whose MVSA confidence is below this."""
+    consistency_views: int = 2
+    """Keep a pixel only when at least this many neighbour views agree with its depth (0 = off)."""
+    consistency_neighbours: int = 8
+    """How many neighbour views (MVSAnywhere's source selection) each view is checked against."""
+    consistency_tol: float = 0.01
+    """Relative depth tolerance of the consistency check."""
+    consistency_px: float = 1.0
+    """Reprojection tolerance of the consistency check, in pixels (of the coarser of two views)."""
+    prior: Literal["off", "agree"] = "off"
+    """``agree``: where the run's MVSA depth agrees with the rendered surface, fuse the MVSA depth."""
+    prior_tol: float = 0.02
+    """Relative tolerance within which the MVSA depth counts as agreeing (--prior agree)."""
+    min_component: float = 0.002
+    """Drop connected pieces of the mesh with fewer than this fraction of its triangles."""
+    min_component_triangles: int = 0
+    """Also drop connected pieces with fewer than this many triangles."""
     metres_per_unit: float | None = None
     """Metres per capture unit, for the paper's metric defaults (default: what the capture says, if anything)."""
     output: Path | None = None
@@ -93,11 +129,10 @@ def _numpy_checkpoint_globals() -> list:
     return [np.core.multiarray.scalar, np.dtype, *dtypes]
 
 
-def _rendered_views(config_path: Path, every: int, min_alpha: float, info: dict) -> Iterator[DepthView]:
-    """Render the training views of a trained model, as views in the capture's frame and units."""
+def _load_pipeline(config_path: Path):
+    """(pipeline, checkpoint path, step) of a trained run, with errors that say what to do."""
     import torch
     from nerfstudio.utils.eval_utils import eval_setup
-    from rich.progress import track
 
     if not config_path.is_file():
         raise MeshError(f"{config_path}: no such config; pass the config.yml that ns-train wrote")
@@ -108,31 +143,118 @@ def _rendered_views(config_path: Path, every: int, min_alpha: float, info: dict)
             _, pipeline, checkpoint, step = eval_setup(config_path, test_mode="inference")
     except KeyError as err:
         raise MeshError(f"{config_path}: unknown method {err}; is the mvsa-splat plugin installed (pip install -e .)?") from err
-    from mvsa_splat.captures import load_capture
+    return pipeline, checkpoint, step
 
-    outputs = pipeline.datamanager.train_dataparser_outputs
-    capture = load_capture(Path(pipeline.datamanager.config.dataparser.data), check_images=False)
+
+def _fused_depth(rendered: dict, wanted: str, config_path: Path, notes: set[str]):
+    """The rendered depth to fuse, [H, W, 1] nerfstudio units: surface_depth, falling back to the
+    expected depth (with a note) for models that do not render it."""
+    if wanted == "surface":
+        if rendered.get("surface_depth") is not None:
+            return rendered["surface_depth"], "surface_depth"
+        notes.add("the model renders no surface_depth (plain Splatfacto or an older run): fusing its expected depth")
+    if rendered.get("depth") is None:
+        raise MeshError(f"{config_path}: the model renders no depth; mesh extraction needs a Splatfacto-family model")
+    return rendered["depth"], "depth"
+
+
+def _prior_depth(maps: MapsFolder, stem: str, size: tuple[int, int]) -> np.ndarray | None:
+    """The run's MVSA depth of one view (capture units) at the render's size (H, W), nearest map pixel."""
+    import torch
+
+    from mvsa_splat.splat.datamanager import nearest_resize
+
+    if not maps.has("depth", stem):
+        return None
+    depth = np.nan_to_num(maps.load_depth(stem), nan=0.0, posinf=0.0, neginf=0.0)  # [Hc, Wc]
+    return nearest_resize(torch.from_numpy(np.ascontiguousarray(depth))[..., None], size)[..., 0].numpy()
+
+
+def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dict, filters: dict):
+    """Render the training views of a trained model, as views in the capture's frame and units.
+
+    Returns ``(views, priors)``: ``priors`` [H, W] per view (None where a view has no map) with
+    ``--prior agree``, else None. Counts what the alpha mask removed into ``filters``.
+    """
+    import torch
+    from rich.progress import track
+
+    from mvsa_splat.captures import load_capture
+    from mvsa_splat.splat.datamanager import cameras_distorted
+
+    pipeline, checkpoint, step = _load_pipeline(config_path)
+    datamanager = pipeline.datamanager
+    outputs = datamanager.train_dataparser_outputs
+    capture = load_capture(Path(datamanager.config.dataparser.data), check_images=False)
     transform, scale = dataparser_map(capture, outputs)
     info.update(
         checkpoint=str(checkpoint), step=int(step), dataparser_transform=transform.tolist(), dataparser_scale=scale,
         undone="poses mapped back with the inverse dataparser transform, depths divided by the dataparser scale",
     )
     cameras = outputs.cameras
+    maps = None
+    if config.prior == "agree":
+        if cameras_distorted(cameras):
+            raise MeshError(f"{config_path}: --prior agree needs undistorted cameras "
+                            "(nerfstudio crops distorted images, so the maps do not line up)")
+        maps = getattr(datamanager, "maps", None) or MapsFolder.of_capture(capture.root)  # plain Splatfacto: DATA/mvsa
+        if not maps.has_depth_folder():
+            raise MeshError(f"{maps.root}: no depth/ folder for --prior agree; run `mvsa_splat precompute --data {capture.root}`")
+        info.update(prior_maps=str(maps.root))
     model = pipeline.model
     device = next(model.parameters()).device
+    views, priors, notes, fused_keys = [], [], set(), set()
     for index in track(range(0, len(cameras), every), description="rendering views"):
         camera = cameras[index : index + 1].to(device)
         with torch.no_grad():
             rendered = model.get_outputs_for_camera(camera)
-        if rendered.get("depth") is None:
-            raise MeshError(f"{config_path}: the model renders no depth; mesh extraction needs a Splatfacto-family model")
-        depth = rendered["depth"][..., 0].float().cpu().numpy() / scale
+        depth_ns, key = _fused_depth(rendered, config.depth, config_path, notes)
+        fused_keys.add(key)
+        depth = np.nan_to_num(depth_ns[..., 0].float().cpu().numpy() / scale, nan=0.0, posinf=0.0, neginf=0.0)
         alpha = rendered["accumulation"][..., 0].float().cpu().numpy()
-        depth = np.where(alpha >= min_alpha, depth, 0.0).astype(np.float32)
+        low_alpha = (depth > 0) & (alpha < config.min_alpha)
+        filters["rendered_pixels"] = filters.get("rendered_pixels", 0) + int((depth > 0).sum())
+        filters["removed_by_alpha"] = filters.get("removed_by_alpha", 0) + int(low_alpha.sum())
+        depth = np.where(low_alpha, 0.0, depth).astype(np.float32)
         image = (rendered["rgb"].clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
         K = camera.get_intrinsics_matrices()[0].cpu().numpy().astype(np.float64)  # +0.5 pixel centres
         world_T_cam = capture_from_ns(camera.camera_to_worlds[0].cpu().numpy(), transform, scale)
-        yield DepthView(depth, K, world_T_cam, image, f"view {index}")
+        stem = Path(outputs.image_filenames[index]).stem
+        views.append(DepthView(depth, K, world_T_cam, image, stem))
+        if maps is not None:
+            priors.append(_prior_depth(maps, stem, depth.shape))
+    for note in sorted(notes):
+        print(f"mvsa_splat mesh: note: {note}")
+    info.update(depth_fused=sorted(fused_keys), notes=sorted(notes))
+    return views, (priors if maps is not None else None)
+
+
+def _cut_confidence(views: list[DepthView], min_confidence: float) -> tuple[list[DepthView], int]:
+    """--from-depths: the views without pixels below ``min_confidence`` (where confidence maps exist)."""
+    if min_confidence <= 0:
+        return views, 0
+    cut, removed = [], 0
+    for view in views:
+        if view.confidence is None:
+            cut.append(view)
+            continue
+        low = (clean_depth(view.depth) > 0) & (view.confidence < min_confidence)
+        removed += int(low.sum())
+        cut.append(replace(view, depth=np.where(low, 0.0, clean_depth(view.depth)).astype(np.float32)))
+    return cut, removed
+
+
+def _with_prior(views: list[DepthView], priors: list[np.ndarray | None], tolerance: float) -> tuple[list[DepthView], int]:
+    """--prior agree: each view's depth with the prior's where the two agree; how many pixels took it."""
+    out, used = [], 0
+    for view, prior in zip(views, priors):
+        if prior is None:
+            out.append(view)
+            continue
+        depth, count = prior_where_agreeing(view.depth, prior, tolerance)
+        out.append(replace(view, depth=depth))
+        used += count
+    return out, used
 
 
 def _capture_of(mvsa_dir: Path):
@@ -162,12 +284,27 @@ def _metres_per_unit_of_run(config_path: Path) -> float | None:
         return None
 
 
+def _settings(config: MeshConfig) -> dict:
+    return {key: (str(value) if isinstance(value, Path) else value) for key, value in asdict(config).items()}
+
+
 def run(config: MeshConfig) -> Path:
     if (config.load_config is None) == (config.from_depths is None):
         raise MeshError("give exactly one of --load-config (a trained model) or --from-depths (CAPTURE/mvsa)")
     every = views_stride(config.views)
+    consistency = ConsistencySettings(
+        config.consistency_views, config.consistency_neighbours, config.consistency_tol, config.consistency_px
+    )
+    consistency.check()
+    if config.prior == "agree" and config.load_config is None:
+        raise MeshError("--prior agree compares a trained model's rendered surface with its maps; it needs --load-config")
+    if config.prior_tol <= 0:
+        raise MeshError(f"--prior-tol {config.prior_tol}: must be > 0 (a relative depth tolerance, e.g. 0.02)")
     info: dict = {"method": config.method, "units": "capture units", "frame": "capture world frame"}
+    info["settings"] = _settings(config)
+    filters: dict = {}
     metres_per_unit = config.metres_per_unit
+    priors = None
     if config.from_depths is not None:
         from mvsa_splat.meshing.fusion import iter_precomputed_views
 
@@ -176,23 +313,39 @@ def run(config: MeshConfig) -> Path:
             raise MeshError(f"{mvsa_dir}: no depth/ folder; run `mvsa_splat precompute --data CAPTURE` and pass CAPTURE/mvsa")
         capture = _capture_of(mvsa_dir)
         metres_per_unit = metres_per_unit if metres_per_unit is not None else capture.metres_per_unit
-        views = iter_precomputed_views(capture, mvsa_dir, min_confidence=config.min_confidence, every=every)
+        views = list(iter_precomputed_views(capture, mvsa_dir, every=every))
+        filters["depth_pixels"] = sum(int((clean_depth(v.depth) > 0).sum()) for v in views)
+        views, filters["removed_by_confidence"] = _cut_confidence(views, config.min_confidence)
         info.update(source=f"precomputed depths {mvsa_dir}", capture=str(capture.root))
         output = config.output or mvsa_dir / f"mesh_{config.method}.ply"
     else:
         assert config.load_config is not None
         if metres_per_unit is None:
             metres_per_unit = _metres_per_unit_of_run(config.load_config)
-        views = _rendered_views(config.load_config, every, config.min_alpha, info)
+        views, priors = _rendered_views(config.load_config, every, config, info, filters)
         info.update(source=f"trained model {config.load_config}", min_alpha=config.min_alpha)
         output = config.output or config.load_config.parent / f"mesh_{config.method}.ply"
 
-    params, views = resolve_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, metres_per_unit)
+    views, consistency_stats = filter_consistent(views, consistency)
+    filters["removed_by_consistency"] = consistency_stats["removed_pixels"]
+    params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, metres_per_unit)
+    if priors is not None:
+        views, filters["prior_pixels"] = _with_prior(views, priors, config.prior_tol)
+    filters["fused_pixels"] = sum(int((clean_depth(v.depth) > 0).sum()) for v in views)
+    print(f"mesh: {len(views)} views, {filters['fused_pixels']} pixels kept ({filters}); voxel {params.voxel_size:.4g}, "
+          f"sdf_trunc {params.sdf_trunc:.4g}, max depth {params.max_depth:.4g} (capture units; {params.how})")
     if config.method == "tsdf":
-        mesh = fuse_depths_tsdf(views, params.voxel_size, params.sdf_trunc, params.max_depth, log=None)
+        mesh = fuse_depths_tsdf(views, params.voxel_size, params.sdf_trunc, params.max_depth, min_cluster_fraction=0.0, log=None)
     else:
-        mesh = poisson_from_depths(views, params.voxel_size, params.max_depth, log=None)
-    info.update(params_dict(params), metres_per_unit=metres_per_unit, vertices=len(mesh.vertices), triangles=len(mesh.triangles))
+        mesh = poisson_from_depths(views, params.voxel_size, params.max_depth, min_cluster_fraction=0.0, log=None)
+    triangles = len(mesh.triangles)
+    remove_small_clusters(mesh, config.min_component, config.min_component_triangles)
+    if len(mesh.triangles) == 0:
+        raise MeshError(f"every piece of the mesh is below --min-component {config.min_component} / "
+                        f"--min-component-triangles {config.min_component_triangles}; lower them")
+    filters["triangles_removed_by_min_component"] = triangles - len(mesh.triangles)
+    info.update(params_dict(params), metres_per_unit=metres_per_unit, surface=surface, filters=filters,
+                vertices=len(mesh.vertices), triangles=len(mesh.triangles))
     write_mesh(mesh, output, info)
     print(f"mesh: {len(mesh.triangles)} triangles -> {output} (capture units; settings in {output}.json)")
     return output
@@ -202,5 +355,5 @@ def main(argv: list[str] | None = None, prog: str = "mvsa_splat mesh") -> None:
     config = tyro.cli(MeshConfig, args=argv, prog=prog)
     try:
         run(config)
-    except (MeshError, FileNotFoundError, ValueError) as err:
+    except (MeshError, FileNotFoundError, ValueError) as err:  # ConsistencyError and FusionError are ValueErrors
         raise SystemExit(f"mvsa_splat mesh: {err}") from None
