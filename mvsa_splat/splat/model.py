@@ -19,16 +19,13 @@ What it changes in nerfstudio's SplatfactoModel (1.1.5, gsplat 1.4):
   views lack maps (the datamanager records which have them); ``--pipeline.model.regularise False``
   turns the terms off, needs no maps and renders exactly as Splatfacto does (for comparisons);
 - LPIPS: torchmetrics downloads AlexNet when it is built; without the weights in the torch hub
-  cache it is skipped with one warning instead of failing (or touching the network).
+  cache it is skipped with one warning instead of failing (``mvsa_splat.splat.offline_lpips``).
 """
 
 from __future__ import annotations
 
-import contextlib
-import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Callable, Dict, Iterator, List, Literal, NamedTuple, Optional, Tuple, Type, Union
+from typing import Callable, Dict, List, Literal, Optional, Tuple, Type, Union
 
 import torch
 import torch.nn.functional as F
@@ -39,9 +36,8 @@ from nerfstudio.models.splatfacto import RGB2SH, SplatfactoModel, SplatfactoMode
 from mvsa.camera import flip_opencv_opengl
 from mvsa.geometry import invert_rigid
 from mvsa_splat.raster import tiles
-from mvsa_splat.raster.project import sh_colors
-from mvsa_splat.raster.select import get_rasterization, gsplat_cuda_works
-from mvsa_splat.splat import losses, surface
+from mvsa_splat.raster.select import get_rasterization
+from mvsa_splat.splat import losses
 from mvsa_splat.splat import pruning
 from mvsa_splat.splat.datamanager import (
     MAP_KEYS,
@@ -52,6 +48,8 @@ from mvsa_splat.splat.datamanager import (
     nearest_resize,
     resize_maps,
 )
+from mvsa_splat.splat.channels import RenderNeeds, colours_with_geometry, evaluate_sh, geometry_outputs
+from mvsa_splat.splat.offline_lpips import offline_lpips
 from mvsa_splat.splat.surface import SurfaceDepthKind
 
 
@@ -73,19 +71,6 @@ SEED_SHAPES_KEY = "mvsa_seed_shapes"
 [n, 4] wxyz, log_scales [n, 3]) for the first n seed points."""
 
 
-class RenderNeeds(NamedTuple):
-    """What one rasterisation carries besides the colours, and what it outputs."""
-
-    expected_depth: bool
-    """The expected depth channel (RGB+ED): outputs["depth"]."""
-    normals: bool
-    """The Gaussian normals as three colour channels: outputs["normal"]."""
-    planes: bool
-    """Their plane distances as one more channel (the planar surface depth)."""
-    surface_depth: bool
-    """outputs["surface_depth"]."""
-
-
 @dataclass
 class MVSASplatfactoModelConfig(SplatfactoModelConfig):
     """Splatfacto with MVSA depth / normal priors (defaults from configs/splat_losses.yaml)."""
@@ -97,11 +82,11 @@ class MVSASplatfactoModelConfig(SplatfactoModelConfig):
     """auto: gsplat's CUDA rasteriser on a CUDA device where its backend builds and renders, the
     pure-PyTorch tile rasteriser elsewhere (mvsa_splat.raster.select); gsplat / torch: that one."""
     depth: losses.DepthTermConfig = field(default_factory=losses.loss_default("depth"))
-    """Depth term between the rendered expected depth and the MVSA depth."""
+    """Depth term between the rendered surface depth (--pipeline.model.surface-depth) and the MVSA depth."""
     normal: losses.TermConfig = field(default_factory=losses.loss_default("normal"))
     """L1 + (1 - cos) between the rendered Gaussian normals (shortest scale axis) and the MVSA normals."""
     depth_normal: losses.DepthNormalTermConfig = field(default_factory=losses.loss_default("depth_normal"))
-    """L1 + (1 - cos) between the normals of the rendered depth (its gradients) and the MVSA normals."""
+    """L1 + (1 - cos) between the normals of the rendered surface depth (its gradients) and the MVSA normals."""
     flatten: losses.TermConfig = field(default_factory=losses.loss_default("flatten"))
     """Mean over Gaussians of the smallest scale (nerfstudio units), as the official regsplatfacto."""
     opacity: losses.TermConfig = field(default_factory=losses.loss_default("opacity"))
@@ -123,19 +108,6 @@ def viewmat_from_c2w(camera_to_worlds: torch.Tensor) -> torch.Tensor:
     return invert_rigid(flip_opencv_opengl(camera_to_worlds))  # [C, 4, 4]
 
 
-def evaluate_sh(sh_degree: int, coeffs: torch.Tensor, means: torch.Tensor, viewmat: torch.Tensor) -> torch.Tensor:
-    """View-dependent colours [1, N, 3] of SH coefficients [N, K, 3] seen from viewmat [1, 4, 4],
-    clamp_min(SH(dir) + 0.5, 0), as the rasteriser computes them inside ``rasterization``: with
-    gsplat's kernel on a GPU where it works, with the CPU rasteriser's elsewhere."""
-    if coeffs.is_cuda and gsplat_cuda_works(coeffs.device.index or 0):
-        from gsplat import spherical_harmonics
-
-        campos = torch.linalg.inv(viewmat[0])[:3, 3]  # [3]
-        return torch.clamp_min(spherical_harmonics(sh_degree, means - campos, coeffs) + 0.5, 0.0)[None]
-    every_one_visible = torch.ones(1, means.shape[0], dtype=torch.int32, device=means.device)  # [1, N]
-    return sh_colors(sh_degree, coeffs, means, viewmat, every_one_visible)
-
-
 TERMS_KEY = "mvsa_terms"
 """Key of a training render's outputs under which get_loss_dict keeps its raw regulariser values."""
 
@@ -143,49 +115,6 @@ TERMS_KEY = "mvsa_terms"
 def as_metrics(terms: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
     """Raw regulariser values as metrics: ``mvsa/<term>``, detached (logged, never back-propagated)."""
     return {f"mvsa/{name}": value.detach() for name, value in terms.items()}
-
-
-# ----------------------------------------------------------------------------- LPIPS offline
-
-
-class _UnavailableLPIPS(torch.nn.Module):
-    """Stands in for LPIPS when its AlexNet weights are not on disk: returns NaN (dropped later)."""
-
-    available = False
-
-    def forward(self, *args, **kwargs) -> torch.Tensor:  # noqa: ARG002
-        return torch.tensor(float("nan"))
-
-
-def _alexnet_weights_path() -> Path:
-    from torchvision.models import AlexNet_Weights
-
-    return Path(torch.hub.get_dir()) / "checkpoints" / Path(AlexNet_Weights.IMAGENET1K_V1.url).name
-
-
-@contextlib.contextmanager
-def _offline_lpips() -> Iterator[None]:
-    """While Splatfacto builds its metrics: build LPIPS only if AlexNet's weights are cached."""
-    import torchmetrics.image.lpip as lpip_module
-
-    real = lpip_module.LearnedPerceptualImagePatchSimilarity
-
-    def build(*args, **kwargs):
-        if _alexnet_weights_path().is_file():
-            return real(*args, **kwargs)
-        warnings.warn(
-            f"LPIPS skipped: AlexNet weights not found at {_alexnet_weights_path()} and they cannot be "
-            "downloaded offline (copy them there to get LPIPS in evaluations)",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-        return _UnavailableLPIPS()
-
-    lpip_module.LearnedPerceptualImagePatchSimilarity = build
-    try:
-        yield
-    finally:
-        lpip_module.LearnedPerceptualImagePatchSimilarity = real
 
 
 # ----------------------------------------------------------------------------- the model
@@ -205,7 +134,7 @@ class MVSASplatfactoModel(SplatfactoModel):
             seed_colours = seed[1].float()
             self.seed_points = (seed[0], seed[1][:0])
         try:
-            with _offline_lpips():
+            with offline_lpips():
                 super().populate_modules()
         finally:
             self.seed_points = seed
@@ -312,7 +241,7 @@ class MVSASplatfactoModel(SplatfactoModel):
         """(colours, sh_degree) for the rasteriser. Without normals Splatfacto's: the SH coefficients
         [N, K, 3] (sigmoid colours [N, 3] at SH degree 0). With them the colours are evaluated here
         and the Gaussian normals ride along as three more channels, [1, N, 6], so that one pass
-        renders both; with_planes adds their plane distances (surface.plane_channels), [1, N, 7]."""
+        renders both; with_planes adds their plane distances, [1, N, 7] (mvsa_splat.splat.channels)."""
         cfg = self.config
         sh_degree = min(self.step // cfg.sh_degree_interval, cfg.sh_degree) if cfg.sh_degree > 0 else None
         coeffs = torch.cat((gaussians["features_dc"][:, None, :], gaussians["features_rest"]), dim=1)  # [N, K, 3]
@@ -322,10 +251,8 @@ class MVSASplatfactoModel(SplatfactoModel):
             rgb = torch.sigmoid(gaussians["features_dc"])[None]  # [1, N, 3]
         else:
             rgb = evaluate_sh(sh_degree, coeffs, gaussians["means"], viewmat)  # [1, N, 3]
-        normals = losses.gaussian_normals(gaussians["means"], gaussians["quats"], gaussians["scales"], viewmat[0])
-        if with_planes:
-            normals = surface.plane_channels(normals, gaussians["means"], viewmat[0])  # [N, 4]
-        return torch.cat((rgb, normals[None]), dim=-1), None  # [1, N, 6 or 7]
+        geometry = (gaussians["means"], gaussians["quats"], gaussians["scales"], viewmat)
+        return colours_with_geometry(rgb, *geometry, with_planes), None  # [1, N, 6 or 7]
 
     def _outputs(self, camera: Cameras, render: torch.Tensor, alpha: torch.Tensor, needs: RenderNeeds, K: torch.Tensor) -> Dict:
         """Splatfacto's outputs of render [1, H, W, 3 (+3 normals (+1 plane distance)) (+1 expected
@@ -344,13 +271,7 @@ class MVSASplatfactoModel(SplatfactoModel):
             "accumulation": alpha.squeeze(0),
             "background": background if self.training else background.expand(height, width, 3),
         }
-        if needs.normals:
-            normal_sum = render[0, ..., 3:6].permute(2, 0, 1).contiguous()  # [3, H, W], alpha-weighted
-            outputs["normal"] = losses.normalise(normal_sum).permute(1, 2, 0)  # [H, W, 3] (a view)
-        if needs.surface_depth and needs.planes:
-            outputs["surface_depth"] = surface.planar_depth(normal_sum, render[0, ..., 6], alpha[0, ..., 0], K)[..., None]
-        elif needs.surface_depth:
-            outputs["surface_depth"] = surface.expected_surface_depth(depth[0, ..., 0], alpha[0, ..., 0])[..., None]
+        outputs.update(geometry_outputs(render, alpha, needs, K))
         return outputs
 
     def get_outputs(self, camera: Cameras) -> Dict[str, Union[torch.Tensor, List]]:
@@ -536,4 +457,4 @@ class MVSASplatfactoModel(SplatfactoModel):
         return pruning.prune_floaters(self.gauss_params, self.optimizers, self.strategy_state, self._prune_views, self.config.prior_prune, step)
 
 
-__all__ = ["MVSASplatfactoModel", "MVSASplatfactoModelConfig", "MAP_KEYS", "viewmat_from_c2w", "evaluate_sh"]
+__all__ = ["MVSASplatfactoModel", "MVSASplatfactoModelConfig", "MAP_KEYS", "viewmat_from_c2w"]
