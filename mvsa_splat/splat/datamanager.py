@@ -31,6 +31,7 @@ from nerfstudio.data.datasets.base_dataset import InputDataset
 
 from mvsa_splat.captures.dataparser import dataparser_map
 from mvsa_splat.precompute.maps_folder import MapsFolder
+from mvsa_splat.splat.seeding import SEED_SHAPES_KEY, SeedError, SeedView, merge_seed_points, resolve_seed_mode, seed_from_views
 
 MAP_KEYS = ("mvsa_depth", "mvsa_normal", "mvsa_confidence")
 
@@ -219,12 +220,74 @@ class MVSADatamanagerConfig(FullImageDatamanagerConfig):
     _target: Type = field(default_factory=lambda: MVSADatamanager)
     mvsa_dir: Optional[Path] = None
     """Folder with the precomputed maps (depth/, normal/, confidence/); default: DATA/mvsa."""
+    seed: Literal["auto", "sparse", "prior", "prior+sparse"] = "auto"
+    """Initial Gaussians. sparse: the capture's sparse points (sparse_pc.ply, as plain Splatfacto; random
+    without them); prior: from the precomputed maps (confident depth back-projected, voxel-averaged,
+    coloured from the images, flat along the MVSA normal) instead; prior+sparse: both, the prior's
+    first; auto: prior+sparse when every training view has maps, sparse otherwise."""
+    seed_every: int = 1
+    """Seed from every k-th training view (1 = all)."""
+    seed_min_confidence: float = 0.5
+    """Seed only from pixels whose MVSA confidence is at least this."""
+    seed_voxel: Optional[float] = None
+    """Voxel of the prior's seed (nerfstudio units); None: the median pixel footprint (depth / fx) times
+    the stride that leaves about seed-max-points seeds (never finer than the footprint)."""
+    seed_max_points: int = 200_000
+    """At most this many seed points from the prior (a fixed random subset beyond)."""
 
 
 class MVSADatamanager(FullImageDatamanager[MVSADataset]):
     """Full-image datamanager with MVSA maps; also trains on a CPU-only machine."""
 
     config: MVSADatamanagerConfig
+
+    def __init__(self, config: MVSADatamanagerConfig, device: Union[torch.device, str] = "cpu",
+                 test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0,
+                 **kwargs):
+        super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
+                         **kwargs)
+        if test_mode != "inference":  # inference restores the Gaussians from a checkpoint and opens no image
+            self.seed_gaussians()
+
+    def seed_gaussians(self) -> None:
+        """Put the prior's seed points first in the dataparser outputs' points3D_xyz/rgb (which
+        VanillaPipeline hands Splatfacto as seed_points) and their SeedShapes in the training
+        dataset's metadata (SEED_SHAPES_KEY), as --pipeline.datamanager.seed says."""
+        from nerfstudio.utils.rich_utils import CONSOLE
+
+        config = self.config
+        if config.seed_every < 1 or not 0.0 <= config.seed_min_confidence <= 1.0:
+            raise SeedError(f"--pipeline.datamanager.seed-every must be >= 1 and seed-min-confidence in [0, 1], "
+                            f"got {config.seed_every} and {config.seed_min_confidence}")
+        mode = resolve_seed_mode(config.seed, self.train_dataset.metadata[MAPS_COVERAGE_KEY].problem())
+        if mode == "sparse":
+            return
+        indices = range(0, len(self.train_dataset), config.seed_every)
+        seed = seed_from_views((self.seed_view(i) for i in indices), config.seed_min_confidence, config.seed_voxel,
+                               config.seed_max_points)
+        metadata = self.train_dataparser_outputs.metadata
+        sparse = len(metadata.get("points3D_xyz", ())) if mode == "prior+sparse" else 0
+        xyz, rgb = merge_seed_points(seed, metadata.get("points3D_xyz"), metadata.get("points3D_rgb"),
+                                     keep_sparse=mode == "prior+sparse")
+        for target in (metadata, self.train_dataset.metadata):
+            target["points3D_xyz"], target["points3D_rgb"] = xyz, rgb
+        self.train_dataset.metadata[SEED_SHAPES_KEY] = seed.shapes
+        CONSOLE.log(f"seed ({mode}): {len(seed.xyz)} points from the prior of {seed.views} views "
+                    f"({seed.samples} confident pixels, voxel {seed.voxel:.4g} nerfstudio units) + {sparse} sparse points")
+
+    def seed_view(self, index: int) -> SeedView:
+        """Training view index as the seeding reads it: the cached image and the maps the dataset
+        attached to it (at the image's size, nerfstudio units), and its nerfstudio camera."""
+        data = self.cached_train[index]
+        if "mvsa_depth" not in data:
+            raise SeedError(f"training view {self.train_dataset.image_filenames[index]} has no MVSA maps in {self.maps.root}")
+        image = data["image"][..., :3].cpu()
+        image = image.float() / 255.0 if image.dtype == torch.uint8 else image.float()
+        camera = self.train_dataset.cameras[index]
+        return SeedView(depth=data["mvsa_depth"][..., 0].cpu(), normal=data["mvsa_normal"].cpu(),
+                        confidence=data["mvsa_confidence"][..., 0].cpu(), image=image,
+                        K=camera.get_intrinsics_matrices().reshape(3, 3).cpu(),
+                        camera_to_world=camera.camera_to_worlds.reshape(3, 4).cpu())
 
     @cached_property
     def maps(self) -> MapsFolder:
