@@ -11,6 +11,7 @@ import torch
 
 from mvsa.camera import camera_rays, flip_opencv_opengl
 from mvsa_splat.splat import losses, surface
+from mvsa_splat.splat.seeding import SeedShapes
 
 torch.set_num_threads(2)
 
@@ -185,7 +186,7 @@ def test_opacity_is_a_term_of_its_own_with_flags():
 
 @dataclass
 class _SeedShapes:
-    """Stand-in of mvsa_splat.splat.seeding.SeedShapes: the two fields the model reads."""
+    """Any object with the two fields the model reads (seeding.SeedShapes refuses bad shapes itself)."""
 
     quats: torch.Tensor  # [n, 4] wxyz
     log_scales: torch.Tensor  # [n, 3]
@@ -194,7 +195,8 @@ class _SeedShapes:
 def _seeded_model(shapes, random_init: bool = False, points: int = 30):
     from nerfstudio.data.scene_box import SceneBox
 
-    from mvsa_splat.splat.model import SEED_SHAPES_KEY, MVSASplatfactoModelConfig
+    from mvsa_splat.splat.model import MVSASplatfactoModelConfig
+    from mvsa_splat.splat.seeding import SEED_SHAPES_KEY
 
     generator = torch.Generator().manual_seed(2)
     means = torch.rand(points, 3, generator=generator) * 2 - 1
@@ -211,7 +213,7 @@ def test_seed_shapes_replace_the_first_rows_of_quats_and_scales():
     generator = torch.Generator().manual_seed(7)
     quats = torch.nn.functional.normalize(torch.randn(n, 4, generator=generator), dim=-1)
     log_scales = torch.log(torch.rand(n, 3, generator=generator) * 0.1 + 0.001)
-    model = _seeded_model(_SeedShapes(quats, log_scales))
+    model = _seeded_model(SeedShapes(quats, log_scales))
     plain = _seeded_model(None)  # Splatfacto's own start, same seed
     torch.testing.assert_close(model.quats[:n].detach(), quats)
     torch.testing.assert_close(model.scales[:n].detach(), log_scales)
@@ -220,12 +222,12 @@ def test_seed_shapes_replace_the_first_rows_of_quats_and_scales():
     assert not torch.allclose(plain.scales[:n], log_scales)  # knn spheres differ from the shapes
     torch.testing.assert_close(model.means.detach(), plain.means.detach())
     # random_init ignores the seed points and so their shapes
-    random = _seeded_model(_SeedShapes(quats, log_scales), random_init=True)
+    random = _seeded_model(SeedShapes(quats, log_scales), random_init=True)
     assert random.means.shape[0] == 40 and not torch.allclose(random.scales[:n], log_scales)
 
 
 def test_inconsistent_seed_shapes_are_refused_naming_the_metadata():
     with pytest.raises(ValueError, match=r"mvsa_seed_shapes.*shapes for 31 seed points but the model was seeded with 30"):
-        _seeded_model(_SeedShapes(torch.zeros(31, 4), torch.zeros(31, 3)))
+        _seeded_model(SeedShapes(torch.zeros(31, 4), torch.zeros(31, 3)))
     with pytest.raises(ValueError, match=r"mvsa_seed_shapes.*quats must be \[n, 4\] and log_scales \[n, 3\]"):
         _seeded_model(_SeedShapes(torch.zeros(5, 4), torch.zeros(4, 3)))

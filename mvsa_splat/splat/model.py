@@ -50,6 +50,7 @@ from mvsa_splat.splat.datamanager import (
 )
 from mvsa_splat.splat.channels import RenderNeeds, colours_with_geometry, evaluate_sh, geometry_outputs
 from mvsa_splat.splat.offline_lpips import offline_lpips
+from mvsa_splat.splat.seeding import SEED_SHAPES_KEY
 from mvsa_splat.splat.surface import SurfaceDepthKind
 
 
@@ -66,9 +67,6 @@ GAUSSIAN_TERMS = ("flatten", "opacity")
 """The terms of the Gaussians' parameters alone (no render, no maps)."""
 SURFACE_TERMS = ("depth", "depth_normal")
 """The terms of the rendered surface depth."""
-SEED_SHAPES_KEY = "mvsa_seed_shapes"
-"""Dataset metadata key of the seed points' shapes (mvsa_splat.splat.seeding.SeedShapes: quats
-[n, 4] wxyz, log_scales [n, 3]) for the first n seed points."""
 
 
 @dataclass
