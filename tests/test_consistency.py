@@ -130,3 +130,68 @@ def test_bad_settings_are_named():
         filter_consistent(plane_views(), ConsistencySettings(min_views=3, neighbours=2))
     with pytest.raises(ConsistencyError, match="--consistency-views"):
         filter_consistent(views, ConsistencySettings(min_views=-1))
+
+
+def test_mesh_from_depths_filters_a_planted_floater_and_records_it(tmp_path):
+    """`mvsa_splat mesh --from-depths` end to end: true depths of a synthetic room with a floater
+    planted in one map; the sidecar names the settings and how many pixels each filter removed."""
+    import json
+
+    from mvsa_splat.captures import load_capture
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
+    from mvsa_splat.meshing.extract import MeshConfig, run
+
+    root = tmp_path / "room"
+    synthesize_capture(root, scene="room", views=12, width=64, height=48, seed=0, points=100, colmap=False)
+    capture = load_capture(root)
+    (root / "mvsa" / "depth").mkdir(parents=True)
+    for frame in capture.frames:
+        np.save(root / "mvsa" / "depth" / f"{frame.stem}.npy", capture.ground_truth.load_depth(frame.stem))
+
+    def mesh(views: int | None, name: str) -> dict:
+        out = run(MeshConfig(from_depths=root / "mvsa", consistency_views=views, max_depth=10.0, output=tmp_path / f"{name}.ply"))
+        return json.loads(out.with_name(out.name + ".json").read_text())
+
+    # 12 views around a room: many pixels are seen by one other view only, so one agreeing view is asked for
+    clean = mesh(1, "clean")
+    first = root / "mvsa" / "depth" / f"{capture.frames[0].stem}.npy"
+    depth = np.load(first)
+    floater = np.zeros(depth.shape, bool)
+    floater[18:30, 26:38] = depth[18:30, 26:38] > 0
+    np.save(first, np.where(floater, 0.5 * depth, depth).astype(np.float32))
+    filtered, unfiltered = mesh(1, "filtered"), mesh(None, "unfiltered")  # maps default to no filter
+    assert filtered["settings"]["consistency_views"] == 1 and unfiltered["settings"]["consistency_views"] == 0
+    assert unfiltered["filters"]["removed_by_consistency"] == 0
+    removed = filtered["filters"]["removed_by_consistency"]
+    print(f"removed {removed} of {filtered['filters']['depth_pixels']} pixels; clean maps {clean['filters']['removed_by_consistency']}")
+    assert removed - clean["filters"]["removed_by_consistency"] >= 0.9 * floater.sum()
+    assert removed <= 0.3 * filtered["filters"]["depth_pixels"]
+    assert filtered["filters"]["fused_pixels"] == filtered["filters"]["depth_pixels"] - removed
+    assert filtered["triangles"] > 1000 and filtered["max_depth"] == 10.0
+
+
+def test_rendered_surface_depth_is_fused_and_the_expected_depth_is_the_noted_fallback():
+    import torch
+
+    from mvsa_splat.meshing.extract import MeshError, _fused_depth
+
+    surface, expected = torch.full((4, 5, 1), 2.0), torch.full((4, 5, 1), 3.0)
+    notes: set[str] = set()
+    assert _fused_depth({"surface_depth": surface, "depth": expected}, "surface", None, notes)[1] == "surface_depth"
+    assert _fused_depth({"surface_depth": surface, "depth": expected}, "expected", None, notes)[1] == "depth" and not notes
+    depth, key = _fused_depth({"depth": expected}, "surface", None, notes)
+    assert key == "depth" and torch.equal(depth, expected) and any("surface_depth" in note for note in notes)
+    with pytest.raises(MeshError, match="renders no depth"):
+        _fused_depth({"rgb": surface}, "expected", None, notes)
+
+
+def test_prior_depth_is_read_at_the_render_size(tmp_path):
+    from mvsa_splat.meshing.extract import _prior_depth
+    from mvsa_splat.precompute.maps_folder import MapsFolder
+
+    maps = MapsFolder(tmp_path / "mvsa")
+    depth = np.arange(48 * 64, dtype=np.float32).reshape(48, 64)
+    maps.save_depth("frame_00000", depth)
+    half = _prior_depth(maps, "frame_00000", (24, 32))
+    np.testing.assert_array_equal(half, depth[1::2, 1::2])  # the map pixel under each render pixel's centre
+    assert _prior_depth(maps, "frame_00001", (24, 32)) is None

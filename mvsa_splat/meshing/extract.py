@@ -45,6 +45,12 @@ from mvsa_splat.meshing.fusion import (
 from mvsa_splat.precompute.maps_folder import MapsFolder
 
 
+RENDERED_CONSISTENCY_VIEWS = 2
+MAPS_CONSISTENCY_VIEWS = 0
+"""Measured on a synthetic room with oracle maps (3 % noise, 5 % outliers): filtering the maps at
+the 1 % tolerance removed 76 % of their pixels and cut F@2 % from 0.53 to 0.17 at precision 0.999."""
+
+
 class MeshError(ValueError):
     """The inputs of `mvsa_splat mesh` are unusable (named file, and what to do)."""
 
@@ -74,8 +80,10 @@ class MeshConfig:
     """Rendered pixels whose accumulated opacity is below this carry no depth."""
     min_confidence: float = 0.0
     """With --from-depths: drop pixels whose MVSA confidence is below this."""
-    consistency_views: int = 2
-    """Keep a pixel only when at least this many neighbour views agree with its depth (0 = off)."""
+    consistency_views: int | None = None
+    """Keep a pixel only when at least this many neighbour views agree with its depth (0 = off;
+    default: 2 for a trained model's renders, 0 for --from-depths, whose maps already carry this check
+    as their confidence and whose per-view noise exceeds --consistency-tol)."""
     consistency_neighbours: int = 8
     """How many neighbour views (MVSAnywhere's source selection) each view is checked against."""
     consistency_tol: float = 0.01
@@ -284,6 +292,13 @@ def _metres_per_unit_of_run(config_path: Path) -> float | None:
         return None
 
 
+def _consistency_views(config: MeshConfig) -> int:
+    """--consistency-views, or its default for the source (see MeshConfig.consistency_views)."""
+    if config.consistency_views is not None:
+        return config.consistency_views
+    return RENDERED_CONSISTENCY_VIEWS if config.load_config is not None else MAPS_CONSISTENCY_VIEWS
+
+
 def _settings(config: MeshConfig) -> dict:
     return {key: (str(value) if isinstance(value, Path) else value) for key, value in asdict(config).items()}
 
@@ -293,7 +308,7 @@ def run(config: MeshConfig) -> Path:
         raise MeshError("give exactly one of --load-config (a trained model) or --from-depths (CAPTURE/mvsa)")
     every = views_stride(config.views)
     consistency = ConsistencySettings(
-        config.consistency_views, config.consistency_neighbours, config.consistency_tol, config.consistency_px
+        _consistency_views(config), config.consistency_neighbours, config.consistency_tol, config.consistency_px
     )
     consistency.check()
     if config.prior == "agree" and config.load_config is None:
@@ -301,7 +316,7 @@ def run(config: MeshConfig) -> Path:
     if config.prior_tol <= 0:
         raise MeshError(f"--prior-tol {config.prior_tol}: must be > 0 (a relative depth tolerance, e.g. 0.02)")
     info: dict = {"method": config.method, "units": "capture units", "frame": "capture world frame"}
-    info["settings"] = _settings(config)
+    info["settings"] = _settings(config) | {"consistency_views": consistency.min_views}
     filters: dict = {}
     metres_per_unit = config.metres_per_unit
     priors = None
