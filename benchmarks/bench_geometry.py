@@ -246,11 +246,18 @@ def _train(run: Run, env: Dict[str, str], redo: bool) -> Dict:
     return record
 
 
-def _mesh(command: List[str], output: Path, env: Dict[str, str], redo: bool) -> float:
+def _mesh(command: List[str], output: Path, env: Dict[str, str], redo: bool) -> Optional[float]:
+    """Seconds of the mesh extraction; None when it failed (e.g. an empty mesh): a result of the
+    benchmark (its row says so, its criteria fail), not a reason to lose the other rows."""
     done = output.with_suffix(".bench.json")
     if done.is_file() and output.is_file() and not redo:
         return json.loads(done.read_text())["mesh_s"]
-    seconds = _run(command + ["--output", str(output)], output.with_suffix(".log"), env)
+    output.unlink(missing_ok=True)
+    try:
+        seconds = _run(command + ["--output", str(output)], output.with_suffix(".log"), env)
+    except SystemExit as failure:
+        print(f"[bench] no mesh, its row counts as failed: {failure}", flush=True)
+        return None
     done.write_text(json.dumps({"mesh_s": seconds, "command": command}, indent=2))
     return seconds
 
@@ -305,8 +312,11 @@ COLUMNS = (("F@1%", "f1", "{:.3f}"), ("F@2%", "f2", "{:.3f}"), ("chamfer", "cham
            ("normal c.", "normal_consistency", "{:.3f}"), ("PSNR", "psnr", "{:.2f}"), ("train s", "train_s", "{:.0f}"))
 
 
-def table_row(scene: str, source: str, run: str, at: Dict[float, Dict[str, float]]) -> Dict:
-    """One mesh's metrics from its comparisons at THRESHOLDS (threshold-free ones from the 2 % one)."""
+def table_row(scene: str, source: str, run: str, at: Optional[Dict[float, Dict[str, float]]]) -> Dict:
+    """One mesh's metrics from its comparisons at THRESHOLDS (threshold-free ones from the 2 % one);
+    all None when there is no mesh (``at`` None)."""
+    if at is None:
+        return {"scene": scene, "source": source, "run": run, **{key: None for _, key, _ in COLUMNS}}
     low, high = at[THRESHOLDS[0]], at[THRESHOLDS[1]]
     return {"scene": scene, "source": source, "run": run, "f1": low["fscore"], "f2": high["fscore"],
             "chamfer": high["chamfer"], "accuracy": high["accuracy"], "precision2": high["precision"],
@@ -322,25 +332,32 @@ def format_table(rows: Sequence[Dict]) -> str:
 
 
 def acceptance(rows: Sequence[Dict]) -> List[Dict]:
-    """Issue 11's criteria, each over every (scene, source): passed, and the failing pairs with numbers."""
+    """Issue 11's criteria, each over every (scene, source): passed, and the failing pairs with numbers.
+    Each check gets (mvsa, fusion, plain) rows; a row lacking a value the check reads fails it."""
     def find(scene, source, run):
         return next(r for r in rows if r["scene"] == scene and r["source"] == source and r["run"] == run)
 
-    checks = {
-        "mvsa F >= fusion F (1 % and 2 %)": lambda m, f, p: (m["f1"] >= f["f1"] and m["f2"] >= f["f2"],
-                                                             f"F {m['f1']:.3f}/{m['f2']:.3f} vs {f['f1']:.3f}/{f['f2']:.3f}"),
-        "mvsa F >= 2 x plain F (1 % and 2 %)": lambda m, f, p: (m["f1"] >= 2 * p["f1"] and m["f2"] >= 2 * p["f2"],
-                                                                f"F {m['f1']:.3f}/{m['f2']:.3f} vs plain {p['f1']:.3f}/{p['f2']:.3f}"),
-        "mvsa chamfer and accuracy < plain": lambda m, f, p: (m["chamfer"] < p["chamfer"] and m["accuracy"] < p["accuracy"],
-                                                              f"{m['chamfer']:.4f}/{m['accuracy']:.4f} vs {p['chamfer']:.4f}/{p['accuracy']:.4f}"),
-        "mvsa precision@2% >= 0.6": lambda m, f, p: (m["precision2"] >= 0.6, f"{m['precision2']:.3f}"),
-        "mvsa PSNR >= plain PSNR - 0.5 dB": lambda m, f, p: (m["psnr"] >= p["psnr"] - 0.5, f"{m['psnr']:.2f} vs {p['psnr']:.2f}"),
+    checks = {  # name: (the values read, of which rows, check)
+        "mvsa F >= fusion F (1 % and 2 %)": (("f1", "f2"), "mf", lambda m, f, p: (
+            m["f1"] >= f["f1"] and m["f2"] >= f["f2"], f"F {m['f1']:.3f}/{m['f2']:.3f} vs {f['f1']:.3f}/{f['f2']:.3f}")),
+        "mvsa F >= 2 x plain F (1 % and 2 %)": (("f1", "f2"), "mp", lambda m, f, p: (
+            m["f1"] >= 2 * p["f1"] and m["f2"] >= 2 * p["f2"], f"F {m['f1']:.3f}/{m['f2']:.3f} vs plain {p['f1']:.3f}/{p['f2']:.3f}")),
+        "mvsa chamfer and accuracy < plain": (("chamfer", "accuracy"), "mp", lambda m, f, p: (
+            m["chamfer"] < p["chamfer"] and m["accuracy"] < p["accuracy"],
+            f"{m['chamfer']:.4f}/{m['accuracy']:.4f} vs {p['chamfer']:.4f}/{p['accuracy']:.4f}")),
+        "mvsa precision@2% >= 0.6": (("precision2",), "m", lambda m, f, p: (m["precision2"] >= 0.6, f"{m['precision2']:.3f}")),
+        "mvsa PSNR >= plain PSNR - 0.5 dB": (("psnr",), "mp", lambda m, f, p: (
+            m["psnr"] >= p["psnr"] - 0.5, f"{m['psnr']:.2f} vs {p['psnr']:.2f}")),
     }
     pairs = sorted({(r["scene"], r["source"]) for r in rows if r["run"] == "mvsa-splatfacto"})
     results = []
-    for name, check in checks.items():
-        outcomes = {f"{s}/{src}": check(find(s, src, "mvsa-splatfacto"), find(s, src, "fusion"), find(s, "-", "splatfacto"))
-                    for s, src in pairs}
+    for name, (keys, of_rows, check) in checks.items():
+        outcomes = {}
+        for scene, source in pairs:
+            mvsa, fusion, plain = find(scene, source, "mvsa-splatfacto"), find(scene, source, "fusion"), find(scene, "-", "splatfacto")
+            read = [row for letter, row in zip("mfp", (mvsa, fusion, plain)) if letter in of_rows]
+            lacking = [row["run"] for row in read if any(row[key] is None or math.isnan(row[key]) for key in keys)]
+            outcomes[f"{scene}/{source}"] = (False, "no value: " + ", ".join(lacking)) if lacking else check(mvsa, fusion, plain)
         failing = {pair: detail for pair, (ok, detail) in outcomes.items() if not ok}
         results.append({"criterion": name, "passed": not failing, "failing": failing,
                         "details": {pair: detail for pair, (_, detail) in outcomes.items()}})
@@ -391,13 +408,17 @@ def main(cfg: GeometryBenchConfig) -> Dict:
     rows = []
     for scene, (work, capture, maps, extent, scene_runs) in scenes.items():
         jobs = [(job, seconds) for job, seconds in zip(mesh_jobs, mesh_seconds) if job[0] == scene]
-        labels = {f"{label}@{source}" if source != "-" else label: output for (_, source, label, _, output), _ in jobs}
-        at = {t: _compare(capture, labels, t * extent, work, cfg.samples, env, "compare" in redo) for t in THRESHOLDS}
+        labels = {f"{label}@{source}" if source != "-" else label: output
+                  for (_, source, label, _, output), seconds in jobs if seconds is not None}
+        at = {t: _compare(capture, labels, t * extent, work, cfg.samples, env, "compare" in redo) for t in THRESHOLDS} if labels else {}
         for (_, source, label, _, output), seconds in jobs:
             key = f"{label}@{source}" if source != "-" else label
-            row = table_row(scene, source, label, {t: at[t][key] for t in THRESHOLDS})
+            row = table_row(scene, source, label, {t: at[t][key] for t in THRESHOLDS} if key in labels else None)
             row.update(mesh=str(output), mesh_s=seconds, extent=extent,
                        prior_abs_rel_median=_map_error(capture, maps[source]) if source in maps else None)
+            if seconds is None:
+                log_lines = output.with_suffix(".log").read_text(errors="replace").strip().splitlines()
+                row["mesh_error"] = f"{log_lines[-1] if log_lines else 'no output'} (log: {output.with_suffix('.log')})"
             run = next((r for r in scene_runs if r.label == label and r.source == source), None)
             if run is not None:
                 row.update(psnr=_cached_psnr(run), train_s=trained[run]["train_s"], run_folder=str(run.folder))
@@ -407,6 +428,9 @@ def main(cfg: GeometryBenchConfig) -> Dict:
     print("thresholds: " + ", ".join(f"{s}: 1 % = {e * 0.01:.4g}, 2 % = {e * 0.02:.4g} (extent {e:.3g})"
                                      for s, (_, _, _, e, _) in scenes.items()))
     print(format_table(rows))
+    for row in rows:
+        if row.get("mesh_error"):
+            print(f"no mesh for {row['scene']}/{row['source']}/{row['run']}: {row['mesh_error']}")
     criteria = acceptance(rows)
     print("\n" + format_acceptance(criteria))
     report = {"config": {k: str(v) for k, v in asdict(cfg).items()}, "cpu": cpu_model(), "cpu_count": os.cpu_count(),
