@@ -4,7 +4,8 @@ voxel-averaged, coloured from the images and oriented flat along the MVSA normal
 Everything here is in nerfstudio's world frame and units: the views' cameras are nerfstudio's
 (``camera_to_worlds`` [3, 4], OpenGL frame, turned into OpenCV with ``mvsa.camera.flip_opencv_opengl``)
 and their depths are already multiplied by the datamanager's ``depth_scale``. Pixels are
-back-projected through their +0.5 centres (``mvsa.camera.backproject``).
+back-projected through their +0.5 centres (``mvsa.camera.pixel_centre`` / ``rays_through``, as
+``backproject`` does for a whole image).
 
 Each seed Gaussian's rotation has the (voxel-averaged) MVSA normal as its third column and its
 scales are ``(s, s, NORMAL_FRACTION * s)`` with ``s = TANGENT_FRACTION * spacing``, so its shortest
@@ -22,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from mvsa.camera import backproject, flip_opencv_opengl
+from mvsa.camera import flip_opencv_opengl, pixel_centre, rays_through
 
 TANGENT_FRACTION = 0.5
 """In-plane std of a seed Gaussian / seed spacing, measured: seeds of oracle maps of the synthetic room
@@ -123,13 +124,27 @@ def surface_footprints(points_cam: torch.Tensor, normals_cam: torch.Tensor, foot
     return footprints / cos.clamp_min(0.25).sqrt()
 
 
-def view_samples(view: SeedView, keep: torch.Tensor) -> torch.Tensor:
-    """[m, 10] per kept pixel: world point (3), world normal (3), colour (3), surface footprint (1)."""
+def pixel_lattice(height: int, width: int, step: int) -> torch.Tensor:
+    """[H, W] bool: every step-th pixel along rows and columns (the centre one of each step x step block)."""
+    lattice = torch.zeros(height, width, dtype=torch.bool)
+    lattice[step // 2::step, step // 2::step] = True
+    return lattice
+
+
+def view_samples(view: SeedView, keep: torch.Tensor, step: int = 1) -> torch.Tensor:
+    """[m, 10] per kept pixel: world point (3), world normal (3), colour (3), surface footprint (1).
+
+    step > 1: only the pixels of pixel_lattice(step), each standing for its step x step block
+    (footprint x step)."""
+    if step > 1:
+        keep = keep & pixel_lattice(*keep.shape, step)
     camera_cv = flip_opencv_opengl(view.camera_to_world.to(torch.float32))  # [3, 4]
     R, t = camera_cv[:, :3], camera_cv[:, 3]
-    points_cam = backproject(view.depth.to(torch.float32), view.K.to(torch.float32))[keep]  # [m, 3]
+    rows, cols = torch.nonzero(keep, as_tuple=True)  # [m], [m]: only these pixels, not the whole image
+    uv = pixel_centre(cols.to(torch.float32), rows.to(torch.float32))  # [m, 2] +0.5 centres
+    points_cam = rays_through(uv, view.K.to(torch.float32)) * view.depth.to(torch.float32)[keep][:, None]  # [m, 3]
     normals_cam = F.normalize(view.normal.to(torch.float32)[keep], dim=-1, eps=1e-12)  # [m, 3]
-    footprints = surface_footprints(points_cam, normals_cam, pixel_footprints(view, keep))  # [m]
+    footprints = surface_footprints(points_cam, normals_cam, pixel_footprints(view, keep)) * step  # [m]
     colours = view.image.to(torch.float32)[keep]  # [m, 3]
     return torch.cat([points_cam @ R.T + t, normals_cam @ R.T, colours, footprints[:, None]], dim=-1)
 
@@ -137,20 +152,33 @@ def view_samples(view: SeedView, keep: torch.Tensor) -> torch.Tensor:
 # ----------------------------------------------------------------------------- voxels
 
 
+CELL_BITS = 21
+"""Bits per axis of a packed voxel key (3 x 21 = 63: one int64, sorted fast by torch.unique)."""
+
+
 def voxel_keys(points: torch.Tensor, voxel: float) -> torch.Tensor:
-    """[m, 3] int64 integer cell of each point [m, 3] in a grid of cubes of side voxel (origin 0)."""
-    return torch.floor(points.to(torch.float64) / voxel).to(torch.int64)
+    """[m] int64 packed integer cell (x, y, z) of each point [m, 3] in a grid of cubes of side voxel
+    (origin 0); -1 for points 2^20 or more cells from the origin along an axis (or not finite)."""
+    half = 1 << (CELL_BITS - 1)
+    cells = torch.floor(points.to(torch.float64) / voxel)  # [m, 3]
+    inside = torch.isfinite(cells).all(dim=-1) & (cells.abs() < half).all(dim=-1)  # [m]
+    cells = (torch.where(inside[:, None], cells, torch.zeros_like(cells)) + half).to(torch.int64)
+    keys = (cells[:, 0] << (2 * CELL_BITS)) | (cells[:, 1] << CELL_BITS) | cells[:, 2]
+    return torch.where(inside, keys, torch.full_like(keys, -1))
 
 
 def voxel_sums(keys: torch.Tensor, values: torch.Tensor, counts: Optional[torch.Tensor] = None
                ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Sum values [m, C] (each standing for counts [m] samples, default 1) per distinct key [m, 3].
+    """Sum values [m, C] (each standing for counts [m] samples, default 1) per distinct key [m]
+    (key -1 = dropped: out of the grid).
 
-    Returns (keys [v, 3], sums [v, C], counts [v]); sums/counts are the per-voxel means. Sums of
-    sums merge exactly, so views are reduced one at a time and then together."""
+    Returns (keys [v], sums [v, C], counts [v]); sums/counts are the per-voxel means. Sums of sums
+    merge exactly, so views are reduced one at a time and then together."""
     if counts is None:
         counts = torch.ones(keys.shape[0], dtype=values.dtype)
-    unique, inverse = torch.unique(keys, dim=0, return_inverse=True)  # [v, 3], [m]
+    kept = keys >= 0
+    keys, values, counts = keys[kept], values[kept], counts[kept]
+    unique, inverse = torch.unique(keys, return_inverse=True)  # [v], [m]
     sums = torch.zeros(unique.shape[0], values.shape[1], dtype=values.dtype).index_add_(0, inverse, values)
     totals = torch.zeros(unique.shape[0], dtype=values.dtype).index_add_(0, inverse, counts)
     return unique, sums, totals
@@ -164,14 +192,12 @@ def default_voxel(median_footprint: float, samples: int, max_points: int) -> flo
     return float(median_footprint * max(1.0, np.sqrt(samples / max(max_points, 1))))
 
 
-def voxel_average(views: Sequence[SeedView], keeps: Sequence[torch.Tensor], voxel: float
-                  ) -> Tuple[torch.Tensor, torch.Tensor]:
+def voxel_average(samples: Sequence[torch.Tensor], voxel: float) -> Tuple[torch.Tensor, torch.Tensor]:
     """Voxel means [v, 10] (point, normal, colour, footprint as in view_samples) and counts [v] of
-    every view's kept samples, reduced view by view (memory: one view's pixels at a time)."""
+    the samples [m_i, 10] of every view, reduced view by view, then together."""
     parts = []
-    for view, keep in zip(views, keeps):
-        samples = view_samples(view, keep)  # [m, 10]
-        parts.append(voxel_sums(voxel_keys(samples[:, :3], voxel), samples.to(torch.float64)))
+    for view_sample in samples:
+        parts.append(voxel_sums(voxel_keys(view_sample[:, :3], voxel), view_sample.to(torch.float64)))
     keys = torch.cat([p[0] for p in parts])
     sums, counts = voxel_sums(keys, torch.cat([p[1] for p in parts]), torch.cat([p[2] for p in parts]))[1:]
     return sums / counts[:, None], counts
@@ -222,7 +248,8 @@ def seed_from_views(views: Iterable[SeedView], min_confidence: float = 0.5, voxe
     max_points) (a surface's seed count goes as 1 / voxel^2; views that overlap get a finer voxel)
     up to REFINE_STEPS times until 0.8 max_points <= count <= max_points, never finer than the
     median footprint; a fixed random subset caps what is still over max_points (or over it with a
-    given voxel)."""
+    given voxel). Views are sampled every ``step = voxel / (2 x median footprint)`` pixels (at
+    least 1), so the work stays about 4 x max_points samples per covering of the scene."""
     if max_points < 1:
         raise SeedError(f"seed_max_points must be >= 1, got {max_points}")
     if voxel is not None and not voxel > 0:
@@ -233,11 +260,14 @@ def seed_from_views(views: Iterable[SeedView], min_confidence: float = 0.5, voxe
     if samples == 0:
         raise SeedError(f"no pixel of {len(views)} views has valid depth with confidence >= {min_confidence}; "
                         "lower --pipeline.datamanager.seed-min-confidence or seed from the sparse points")
-    if voxel is None:
-        footprints = torch.cat([pixel_footprints(view, keep) for view, keep in zip(views, keeps)])
-        median = float(footprints.median())
-        voxel = default_voxel(median, samples, max_points)
-        means, _ = voxel_average(views, keeps, voxel)
+    footprints = torch.cat([pixel_footprints(view, keep) for view, keep in zip(views, keeps)])
+    median = float(footprints.median())
+    given = voxel is not None
+    voxel = float(voxel) if given else default_voxel(median, samples, max_points)
+    step = max(1, int(voxel / median) // 2)  # >= 2 x 2 samples per voxel per view where it faces the view
+    points = [view_samples(view, keep, step) for view, keep in zip(views, keeps)]  # [m_i, 10] each
+    means, _ = voxel_average(points, voxel)
+    if not given:
         for _ in range(REFINE_STEPS):
             count = means.shape[0]
             if count > max_points:  # a random subset leaves holes; a coarser voxel does not
@@ -246,9 +276,7 @@ def seed_from_views(views: Iterable[SeedView], min_confidence: float = 0.5, voxe
                 voxel = max(median, voxel * float(np.sqrt(count / max_points)))
             else:
                 break
-            means, _ = voxel_average(views, keeps, voxel)
-    else:
-        means, _ = voxel_average(views, keeps, float(voxel))
+            means, _ = voxel_average(points, voxel)
     subset = cap_points(means.shape[0], max_points)
     if subset is not None:
         means = means[subset]
