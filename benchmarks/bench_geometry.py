@@ -9,7 +9,8 @@ For each synthetic scene (`mvsa_splat synth`) and each map source:
   noise, smooth + per pixel; 5 degrees of normal noise; 3 % of the pixels in blobs at a wrong depth
   with confidence <= 0.2),
 it trains, with the same commands a user types (``ns-train ... --machine.device-type cpu``) and the
-same iterations and schedule for every run:
+same iterations and schedule for every run (full resolution for the last third, densification from
+half-way, as bench_train.py):
 - ``splatfacto``: plain Splatfacto (``--pipeline.model.regularise False --pipeline.datamanager.seed
   sparse``), once per scene (it does not read the maps);
 - ``mvsa-splatfacto``: the defaults plus ``--mvsa-args`` (for tuning), on that source's maps;
@@ -20,12 +21,15 @@ and prints one table and a pass/fail line per acceptance criterion of issue 11.
 
 **Scene extent** = the bounding-box diagonal of the part of the true mesh that the cameras see
 (visible_mask of `mvsa_splat compare`'s culling, occlusion margin 1 % of the whole mesh's diagonal):
-the whole mesh would let the outdoor street's unseen far ends set the threshold.
-Chamfer, accuracy and normal consistency are those of the 2 % comparison (its culling margin).
-PSNR: mean over nerfstudio's held-out views, rendered in this process (``eval_setup``).
+the whole mesh would let the outdoor street's unseen far ends set the threshold (24 views 128x96:
+room 8.26, objects 3.47, outdoor 225 capture units). Chamfer, accuracy and normal consistency are
+those of the 2 % comparison (its culling margin). PSNR: mean over the held-out views (every
+``--eval-every``-th), rendered in this process (``eval_setup``). A mesh extraction that fails (e.g.
+an empty mesh) leaves its row without metrics; the criteria reading it fail.
 
 Resumable: each step's folder is keyed by a short hash of its arguments; a step whose outputs exist is
-skipped, so changing ``--mvsa-args`` trains (and meshes, compares) only the new runs.
+skipped, so changing ``--mvsa-args`` trains (and meshes, compares) only the new runs; ``--redo mesh``
+redoes meshes and comparisons after a change of the code (which no key sees).
 Writes OUT/bench_geometry.json.
 """
 
