@@ -69,13 +69,16 @@ def _to_capture_frame(dm, data: Path, xyz: torch.Tensor, normals: torch.Tensor):
 # ----------------------------------------------------------------------------- on the surface
 
 
-@pytest.mark.parametrize("scene", ["room", "objects"])
-def test_seed_points_lie_on_the_true_surface_with_its_normals(captures, scene):
+@pytest.mark.parametrize("scene, resolution", [("room", 1.0), ("objects", 1.0), ("room", 0.5)])
+def test_seed_points_lie_on_the_true_surface_with_its_normals(captures, scene, resolution):
+    """Also at half the image size (--pipeline.datamanager.camera-res-scale-factor 0.5: nerfstudio's
+    scaled cameras and the maps resized with them)."""
     import trimesh
 
     from mvsa_splat.splat.seeding import SEED_SHAPES_KEY
 
-    dm = _datamanager(captures[scene], seed="prior")
+    dm = _datamanager(captures[scene], seed="prior", camera_res_scale_factor=resolution)
+    assert dm.cached_train[0]["image"].shape[:2] == (int(HEIGHT * resolution), int(WIDTH * resolution))
     shapes = dm.train_dataset.metadata[SEED_SHAPES_KEY]
     xyz = dm.train_dataparser_outputs.metadata["points3D_xyz"]
     assert xyz.dtype == torch.float32 and xyz.shape == (len(shapes), 3) and len(shapes) > 1000
@@ -86,8 +89,13 @@ def test_seed_points_lie_on_the_true_surface_with_its_normals(captures, scene):
     depths = np.concatenate([d[d > 0] for d in (np.load(p) for p in (captures[scene] / "ground_truth" / "depth").glob("*.npy"))])
     assert np.median(distance) <= 0.01 * np.median(depths)
     assert np.percentile(distance, 90) <= 0.02 * np.median(depths)
-    cos = np.abs((mesh.face_normals[triangle] * normals_capture).sum(-1))
-    assert np.median(cos) > math.cos(math.radians(2.0)) and np.mean(cos > math.cos(math.radians(15.0))) > 0.9
+    directed = np.linalg.norm(normals_capture, axis=-1) > 0.5  # the rest: voxels across an edge, no normal
+    cos = np.abs((mesh.face_normals[triangle] * normals_capture).sum(-1))[directed]
+    assert directed.mean() > 0.95
+    # measured 0.99 at full size; at 32 x 24 the maps' 2 x 2 averages blend the two walls of every
+    # edge (one block column in 32 per edge), measured 0.895
+    within = 0.95 if resolution == 1.0 else 0.85
+    assert np.median(cos) > math.cos(math.radians(2.0)) and np.mean(cos > math.cos(math.radians(15.0))) > within
     # normals face a camera that saw them (MVSA normals face the camera)
     centres = np.stack([f.world_T_cam[:3, 3] for f in capture.frames])  # [V, 3]
     towards = ((centres[None] - points[:, None]) * normals_capture[:, None]).sum(-1)  # [n, V]
