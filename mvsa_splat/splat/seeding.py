@@ -34,8 +34,6 @@ REFINE_STEPS = 3
 """Times the default voxel is rescaled towards seed_max_points (each pass voxel-averages all views)."""
 NORMAL_FRACTION = 0.1
 """Std along the normal / in-plane std: flat enough that the normal is unambiguously the shortest axis."""
-
-
 MIN_NORMAL_AGREEMENT = 0.5
 """A voxel whose samples' normals average to a shorter vector (two sides of a thin wall, corners,
 no normals in the maps) gets no normal and a round Gaussian."""
