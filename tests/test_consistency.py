@@ -168,6 +168,8 @@ def test_mesh_from_depths_filters_a_planted_floater_and_records_it(tmp_path):
     assert removed <= 0.3 * filtered["filters"]["depth_pixels"]
     assert filtered["filters"]["fused_pixels"] == filtered["filters"]["depth_pixels"] - removed
     assert filtered["triangles"] > 1000 and filtered["max_depth"] == 10.0
+    assert "median depth" in filtered["how"]  # --defaults surface, although the capture is metric
+    assert filtered["surface"]["surface_pixels"] == filtered["filters"]["fused_pixels"]
 
 
 def test_rendered_surface_depth_is_fused_and_the_expected_depth_is_the_noted_fallback():

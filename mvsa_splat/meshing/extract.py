@@ -7,7 +7,8 @@ cameras and depths are taken back from nerfstudio's dataparser frame (OpenGL cam
 scaled poses) to the capture's own frame and units (OpenCV camera, world_T_cam).
 
 From depths (``--from-depths CAPTURE/mvsa``): the precomputed MVSA depth maps (optionally cut at
-``--min-confidence``), the paper's own meshing (TSDF, 4 cm voxels, 3.5 m max depth at metric scale).
+``--min-confidence``), fused by TSDF as in the paper (``--defaults paper``: its 4 cm voxels and
+3.5 m max depth at metric scale).
 
 Both then keep only real surface before fusing (`mvsa_splat.meshing.consistency`): a pixel survives
 when ``--consistency-views`` of its neighbour views agree with its depth (COLMAP's fusion rule);
@@ -94,12 +95,19 @@ class MeshConfig:
     """``agree``: where the run's MVSA depth agrees with the rendered surface, fuse the MVSA depth."""
     prior_tol: float = 0.02
     """Relative tolerance within which the MVSA depth counts as agreeing (--prior agree)."""
+    prior_maps: Path | None = None
+    """Maps folder for --prior agree (default: the run's --pipeline.datamanager.mvsa-dir, else DATA/mvsa)."""
     min_component: float = 0.002
     """Drop connected pieces of the mesh with fewer than this fraction of its triangles."""
     min_component_triangles: int = 0
     """Also drop connected pieces with fewer than this many triangles."""
+    defaults: Literal["surface", "paper"] = "surface"
+    """Where the default voxel size / max depth come from: the filtered surface (median depth / 50,
+    1.2 x its 98 % depth; on ScanNet-like 2 m scenes that is the paper's 4 cm), or the paper's 4 cm
+    and 3.5 m when the metres per unit are known (measured on synthetic metric captures: a room with a
+    3.7 m median depth lost its far half at 3.5 m, maps fusion F@2% 0.58 vs 0.99 with the surface)."""
     metres_per_unit: float | None = None
-    """Metres per capture unit, for the paper's metric defaults (default: what the capture says, if anything)."""
+    """Metres per capture unit, for --defaults paper (default: what the capture says, if anything)."""
     output: Path | None = None
     """Where to write the mesh (.ply). Default: beside the config (mesh_<method>.ply) or in the depths folder."""
 
@@ -205,9 +213,13 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         if cameras_distorted(cameras):
             raise MeshError(f"{config_path}: --prior agree needs undistorted cameras "
                             "(nerfstudio crops distorted images, so the maps do not line up)")
-        maps = getattr(datamanager, "maps", None) or MapsFolder.of_capture(capture.root)  # plain Splatfacto: DATA/mvsa
+        if config.prior_maps is not None:
+            maps = MapsFolder(config.prior_maps)
+        else:  # plain Splatfacto's datamanager has no maps: DATA/mvsa
+            maps = getattr(datamanager, "maps", None) or MapsFolder.of_capture(capture.root)
         if not maps.has_depth_folder():
-            raise MeshError(f"{maps.root}: no depth/ folder for --prior agree; run `mvsa_splat precompute --data {capture.root}`")
+            raise MeshError(f"{maps.root}: no depth/ folder for --prior agree; pass --prior-maps or run "
+                            f"`mvsa_splat precompute --data {capture.root}`")
         info.update(prior_maps=str(maps.root))
     model = pipeline.model
     device = next(model.parameters()).device
@@ -343,7 +355,8 @@ def run(config: MeshConfig) -> Path:
 
     views, consistency_stats = filter_consistent(views, consistency)
     filters["removed_by_consistency"] = consistency_stats["removed_pixels"]
-    params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, metres_per_unit)
+    paper_scale = metres_per_unit if config.defaults == "paper" else None
+    params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, paper_scale)
     if priors is not None:
         views, filters["prior_pixels"] = _with_prior(views, priors, config.prior_tol)
     filters["fused_pixels"] = sum(int((clean_depth(v.depth) > 0).sum()) for v in views)
