@@ -12,6 +12,7 @@ optimiser states and the densification strategy's running state (gsplat's ``stra
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Callable, Dict, List, NamedTuple, Optional, Sequence, Union
 
@@ -182,6 +183,7 @@ def prune_floaters(
     states and the strategy's running state; prints and returns how many were removed."""
     from gsplat.strategy.ops import remove
 
+    tick = time.perf_counter()
     mask = floaters_in_front(
         params["means"].detach(), prior.viewmats, prior.Ks, prior.depth, prior.confidence,
         config.margin, config.min_views, config.min_confidence,
@@ -189,5 +191,8 @@ def prune_floaters(
     count = int(mask.sum())
     if count:
         remove(params=params, optimizers=optimizers, state=state, mask=mask)
-    CONSOLE.print(f"prior-aware pruning, step {step}: removed {count} of {mask.shape[0]} Gaussians in front of the MVSA depth")
+    CONSOLE.print(
+        f"prior-aware pruning, step {step}: removed {count} of {mask.shape[0]} Gaussians in front of the MVSA depth "
+        f"({len(prior.depth)} views, {time.perf_counter() - tick:.2f} s)"
+    )
     return count
