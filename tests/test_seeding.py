@@ -77,7 +77,7 @@ def test_seed_points_lie_on_the_true_surface_with_its_normals(captures, scene, r
 
     from mvsa_splat.splat.seeding import SEED_SHAPES_KEY
 
-    dm = _datamanager(captures[scene], seed="prior", camera_res_scale_factor=resolution)
+    dm = _datamanager(captures[scene], seed="prior", camera_res_scale_factor=resolution, seed_voxel_pixels=1.0)
     assert dm.cached_train[0]["image"].shape[:2] == (int(HEIGHT * resolution), int(WIDTH * resolution))
     shapes = dm.train_dataset.metadata[SEED_SHAPES_KEY]
     xyz = dm.train_dataparser_outputs.metadata["points3D_xyz"]
@@ -191,6 +191,11 @@ def test_the_default_voxel_leaves_about_max_points_and_a_given_voxel_is_used(cap
         assert 0.6 * max_points <= len(capped.xyz) <= max_points and capped.voxel > median
     given = seed_from_views(views, voxel=4 * median)
     assert given.voxel == 4 * median and len(given.xyz) < len(full.xyz)
+    sparser = seed_from_views(views, voxel_pixels=3.0)  # a surface's seed count goes as 1 / voxel^2
+    assert sparser.voxel == pytest.approx(3 * median, rel=1e-6)
+    assert len(full.xyz) / 16 < len(sparser.xyz) < len(full.xyz) / 4
+    with pytest.raises(SeedError, match="seed_voxel_pixels must be > 0"):
+        seed_from_views(views, voxel_pixels=0.0)
     assert default_voxel(0.01, 40_000, 10_000) == pytest.approx(0.02)
     assert default_voxel(0.01, 100, 10_000) == 0.01
     with pytest.raises(SeedError, match="seed-min-confidence"):

@@ -230,8 +230,11 @@ class MVSADatamanagerConfig(FullImageDatamanagerConfig):
     seed_min_confidence: float = 0.5
     """Seed only from pixels whose MVSA confidence is at least this."""
     seed_voxel: Optional[float] = None
-    """Voxel of the prior's seed (nerfstudio units); None: the median pixel footprint (depth / fx) times
-    the stride that leaves about seed-max-points seeds (never finer than the footprint)."""
+    """Voxel of the prior's seed (nerfstudio units); None: seed-voxel-pixels median pixel footprints
+    (depth / fx), coarser if that leaves more than seed-max-points seeds."""
+    seed_voxel_pixels: float = 3.0
+    """Default voxel in pixel footprints at the median depth: the seed density (every seed costs
+    rasterisation time from the first step; Splatfacto densifies where the images need more)."""
     seed_max_points: int = 200_000
     """At most this many seed points from the prior (a fixed random subset beyond)."""
 
@@ -264,7 +267,7 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
             return
         indices = range(0, len(self.train_dataset), config.seed_every)
         seed = seed_from_views((self.seed_view(i) for i in indices), config.seed_min_confidence, config.seed_voxel,
-                               config.seed_max_points)
+                               config.seed_max_points, config.seed_voxel_pixels)
         metadata = self.train_dataparser_outputs.metadata
         sparse = len(metadata.get("points3D_xyz", ())) if mode == "prior+sparse" else 0
         xyz, rgb = merge_seed_points(seed, metadata.get("points3D_xyz"), metadata.get("points3D_rgb"),

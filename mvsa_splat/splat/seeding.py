@@ -239,17 +239,20 @@ def cap_points(count: int, max_points: int, seed: int = 0) -> Optional[torch.Ten
 
 
 def seed_from_views(views: Iterable[SeedView], min_confidence: float = 0.5, voxel: Optional[float] = None,
-                    max_points: int = 200_000) -> PriorSeed:
+                    max_points: int = 200_000, voxel_pixels: float = 1.0) -> PriorSeed:
     """Seed Gaussians from the confident depth of views (nerfstudio frame and units).
 
     voxel None: :func:`default_voxel` of the median footprint, then rescaled by sqrt(count left /
     max_points) (a surface's seed count goes as 1 / voxel^2; views that overlap get a finer voxel)
-    up to REFINE_STEPS times until 0.8 max_points <= count <= max_points, never finer than the
-    median footprint; a fixed random subset caps what is still over max_points (or over it with a
+    up to REFINE_STEPS times until 0.8 max_points <= count <= max_points, never finer than
+    ``voxel_pixels`` median footprints (the seed density: Splatfacto densifies where the images ask
+    for more, and every seed costs rasterisation time from the first step); a fixed random subset caps what is still over max_points (or over it with a
     given voxel). Views are sampled every ``step = voxel / (2 x median footprint)`` pixels (at
     least 1), so the work stays about 4 x max_points samples per covering of the scene."""
     if max_points < 1:
         raise SeedError(f"seed_max_points must be >= 1, got {max_points}")
+    if not voxel_pixels > 0:
+        raise SeedError(f"seed_voxel_pixels must be > 0, got {voxel_pixels}")
     if voxel is not None and not voxel > 0:
         raise SeedError(f"seed_voxel must be > 0 (nerfstudio units) or None for the default, got {voxel}")
     views = list(views)
@@ -260,8 +263,9 @@ def seed_from_views(views: Iterable[SeedView], min_confidence: float = 0.5, voxe
                         "lower --pipeline.datamanager.seed-min-confidence or seed from the sparse points")
     footprints = torch.cat([pixel_footprints(view, keep) for view, keep in zip(views, keeps)])
     median = float(footprints.median())
+    finest = median * float(voxel_pixels)
     given = voxel is not None
-    voxel = float(voxel) if given else default_voxel(median, samples, max_points)
+    voxel = float(voxel) if given else default_voxel(finest, samples, max_points)
     step = max(1, int(voxel / median) // 2)  # >= 2 x 2 samples per voxel per view where it faces the view
     points = [view_samples(view, keep, step) for view, keep in zip(views, keeps)]  # [m_i, 10] each
     means, _ = voxel_average(points, voxel)
@@ -270,8 +274,8 @@ def seed_from_views(views: Iterable[SeedView], min_confidence: float = 0.5, voxe
             count = means.shape[0]
             if count > max_points:  # a random subset leaves holes; a coarser voxel does not
                 voxel *= 1.02 * float(np.sqrt(count / max_points))
-            elif count < 0.8 * max_points and voxel > median:
-                voxel = max(median, voxel * float(np.sqrt(count / max_points)))
+            elif count < 0.8 * max_points and voxel > finest:
+                voxel = max(finest, voxel * float(np.sqrt(count / max_points)))
             else:
                 break
             means, _ = voxel_average(points, voxel)
