@@ -46,10 +46,15 @@ from mvsa_splat.meshing.fusion import (
 from mvsa_splat.precompute.maps_folder import MapsFolder
 
 
-RENDERED_CONSISTENCY_VIEWS = 2
+RENDERED_CONSISTENCY_VIEWS = 0
 MAPS_CONSISTENCY_VIEWS = 0
-"""Measured on a synthetic room with oracle maps (3 % noise, 5 % outliers): filtering the maps at
-the 1 % tolerance removed 76 % of their pixels and cut F@2 % from 0.53 to 0.17 at precision 0.999."""
+"""Off by default, by measurement (benchmarks/bench_geometry.py, room, 24 views 128 x 96, 600
+iterations; F@1 % of the seen extent, precision, recall). Renders of mvsa-splatfacto with oracle
+maps: off 0.950 / 0.955 / 0.946, 1 view 0.904 / 0.954 / 0.859, 2 views 0.835 / 0.952 / 0.743; with
+plane-sweep maps: off 0.793 / 0.880 / 0.721, 2 views 0.764 / 0.943 / 0.642 — the filter buys
+precision with more recall than it is worth once training keeps the Gaussians on the prior's
+surface. The maps themselves: at the 1 % tolerance it removed 76 % of the oracle maps' pixels and
+cut F@2 % from 0.53 to 0.17 at precision 0.999. Turn it on (2) for renders with floaters."""
 
 
 class MeshError(ValueError):
@@ -83,8 +88,8 @@ class MeshConfig:
     """With --from-depths: drop pixels whose MVSA confidence is below this."""
     consistency_views: int | None = None
     """Keep a pixel only when at least this many neighbour views agree with its depth (0 = off;
-    default: 2 for a trained model's renders, 0 for --from-depths, whose maps already carry this check
-    as their confidence and whose per-view noise exceeds --consistency-tol)."""
+    default 0: measured on the synthetic benchmark it cost more recall than it gained precision, see
+    RENDERED_CONSISTENCY_VIEWS; 2 as COLMAP's fusion removes floaters that few views agree with)."""
     consistency_neighbours: int = 8
     """How many neighbour views (MVSAnywhere's source selection) each view is checked against."""
     consistency_tol: float = 0.01
