@@ -4,8 +4,9 @@
 2. `mvsa_splat precompute`: MVSA depths, normals and confidences for every view — the real network
    when ``MVSA_CHECKPOINT`` (or ``--checkpoint``) points to the official weights, otherwise the
    weights-free plane sweep (said so loudly);
-3. `ns-train`: plain Splatfacto and mvsa-splatfacto for the same schedule, on the same rasteriser
-   (our CPU tile rasteriser on a CPU, gsplat on a GPU);
+3. `ns-train`: plain Splatfacto (the capture's sparse points as seed, no MVSA term) and
+   mvsa-splatfacto (seeded from the maps, regularised by them) for the same schedule, on the same
+   rasteriser (our CPU tile rasteriser on a CPU, gsplat on a GPU);
 4. `mvsa_splat mesh`: a TSDF mesh from each trained model and one from the MVSA depths directly;
 5. `mvsa_splat compare`: every mesh against the true mesh -> table, report.md / report.html.
 
@@ -139,7 +140,9 @@ def run(config: DemoConfig) -> dict:
         None, config.fresh, logs,
     )
 
-    runs = {"splatfacto": ["--pipeline.model.regularise", "False"], "mvsa-splatfacto": []}
+    # plain Splatfacto: no MVSA term and the capture's sparse points as its only seed (as Splatfacto)
+    runs = {"splatfacto": ["--pipeline.model.regularise", "False", "--pipeline.datamanager.seed", "sparse"],
+            "mvsa-splatfacto": []}
     configs: dict[str, Path] = {}
     for label, extra in runs.items():
         run_dir = out / "runs" / label / "mvsa-splatfacto"
