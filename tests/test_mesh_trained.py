@@ -2,7 +2,7 @@
 
 Tiny synthetic rooms get oracle maps (ground truth with 3 % MVSA-like noise), are trained with
 `ns-train mvsa-splatfacto`, meshed with the default (scale-free) settings and compared with the true
-mesh in capture units. The area check trains past the start of densification (step 500); the x37
+mesh in capture units. The area check trains past the start of densification (step 200 of 400); the x37
 round trip (COLMAP's arbitrary scale) stops before it, because splitting and pruning amplify
 float rounding differences between the two runs chaotically, which is not what it tests.
 """
@@ -32,7 +32,8 @@ from mvsa_splat.splat.datamanager import write_maps_from_ground_truth
 SCALE = 37.0
 
 
-def _train_and_mesh(root: Path, scale: float, work: Path, views: int, width: int, height: int, iterations: int) -> Path:
+def _train_and_mesh(root: Path, scale: float, work: Path, views: int, width: int, height: int, iterations: int,
+                    extra: tuple = ()) -> Path:
     synthesize_capture(root, scene="room", views=views, width=width, height=height, points=800, seed=5, scale=scale, colmap=False)
     write_maps_from_ground_truth(root, relative_noise=0.03, normal_noise_deg=3.0, seed=11)
     bin_dir = Path(sys.executable).parent
@@ -40,7 +41,7 @@ def _train_and_mesh(root: Path, scale: float, work: Path, views: int, width: int
         str(bin_dir / "ns-train"), "mvsa-splatfacto", "--data", str(root), "--max-num-iterations", str(iterations),
         "--vis", "tensorboard", "--machine.device-type", "cpu", "--output-dir", str(work), "--experiment-name", root.name,
         "--timestamp", "run", "--steps-per-save", str(iterations), "--pipeline.model.num-downscales", "0",
-        "--pipeline.datamanager.cache-images", "cpu",
+        "--pipeline.datamanager.cache-images", "cpu", *extra,
     ]
     result = subprocess.run(train, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
@@ -55,7 +56,8 @@ def _train_and_mesh(root: Path, scale: float, work: Path, views: int, width: int
 @pytest.fixture(scope="module")
 def trained_mesh(tmp_path_factory):
     base = tmp_path_factory.mktemp("trained")
-    return base / "room", _train_and_mesh(base / "room", 1.0, base / "outputs", views=12, width=96, height=72, iterations=800)
+    return base / "room", _train_and_mesh(base / "room", 1.0, base / "outputs", views=12, width=96, height=72,
+                                          iterations=400, extra=("--pipeline.model.warmup-length", "200"))
 
 
 @pytest.fixture(scope="module")
