@@ -4,7 +4,8 @@
 
 Trains, in lock-step on the same machine (so that the load of other processes hits every run
 alike), for the same number of iterations:
-- ``splatfacto``: plain Splatfacto — ``mvsa-splatfacto --pipeline.model.regularise False`` (same
+- ``splatfacto``: plain Splatfacto — ``mvsa-splatfacto --pipeline.model.regularise False
+  --pipeline.datamanager.seed sparse`` (same
   CPU rasteriser, same schedule, no MVSA term);
 - ``mvsa (true+noise)``: mvsa-splatfacto with oracle maps: true depth x (1 + ~3 % relative noise),
   true normals + a few degrees of noise;
@@ -108,6 +109,8 @@ def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: boo
     config.pipeline.datamanager.data = data
     config.pipeline.datamanager.mvsa_dir = maps
     config.pipeline.datamanager.cache_images = "cpu"
+    if not regularise:  # plain Splatfacto starts from the sparse points, as Splatfacto does
+        config.pipeline.datamanager.seed = "sparse"
     model = config.pipeline.model
     model.regularise = regularise
     model.resolution_schedule = cfg.resolution_schedule
