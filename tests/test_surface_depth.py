@@ -52,10 +52,9 @@ def _plane_model(surface_depth: str):
         num_train_data=1,
         seed_points=(means, torch.full((means.shape[0], 3), 128.0)),
     )
-    z = torch.tensor([0.0, 0.0, 1.0])
-    axis = torch.linalg.cross(z, NORMAL_GL)
-    angle = torch.acos(torch.dot(z, NORMAL_GL))
-    quat = torch.cat((torch.cos(angle / 2)[None], torch.sin(angle / 2) * axis / axis.norm()))
+    from mvsa_splat.splat.seeding import quats_from_normals
+
+    quat = quats_from_normals(NORMAL_GL[None].float())[0]  # its third axis, the thin one, is the normal
     with torch.no_grad():
         model.gauss_params["quats"].copy_(quat.expand_as(model.quats))
         model.gauss_params["scales"].copy_(torch.log(torch.tensor([0.07, 0.07, 0.002])).expand_as(model.scales))
