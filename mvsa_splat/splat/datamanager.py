@@ -249,7 +249,9 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
                  **kwargs):
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
-        if test_mode != "inference":  # inference restores the Gaussians from a checkpoint and opens no image
+        # only training ("val", nerfstudio's Trainer) starts from seeds; "test" (ns-eval, ns-render,
+        # the benchmarks' evaluation) and "inference" restore the Gaussians from a checkpoint
+        if test_mode == "val":
             self.seed_gaussians()
 
     def seed_gaussians(self) -> None:
