@@ -17,6 +17,9 @@ class SynthConfig:
     """Output capture directory."""
     scene: Literal["room", "objects", "outdoor"] = "room"
     """room: indoor box with furniture (depth 0.5-6); objects: objects on a table (0.3-2); outdoor: street (2-200, sky)."""
+    texture: Literal["full", "low", "none"] = "full"
+    """full: textured surfaces; low: faint texture with shading from a point light; none: uniform albedo per
+    material with Lambertian shading only (as CAD renders). Ground truth is the same for all three."""
     views: int = 40
     """Number of images."""
     width: int = 640
@@ -50,10 +53,12 @@ def main(argv: list[str] | None = None, prog: str = "mvsa_splat synth") -> None:
         config.out, scene=config.scene, views=config.views, width=config.width, height=config.height,
         trajectory=config.trajectory, scale=config.scale, pose_noise=config.pose_noise, seed=config.seed,
         points=config.points, hfov_deg=config.hfov_deg, colmap=config.colmap, overwrite=config.overwrite,
+        texture=config.texture,
     )
     lo, hi = result.depth_range
     print(
-        f"wrote {len(result.capture)} views {config.width}x{config.height} of '{config.scene}' to {result.root}: "
+        f"wrote {len(result.capture)} views {config.width}x{config.height} of '{config.scene}' "
+        f"(texture {config.texture}) to {result.root}: "
         f"render {result.render_seconds:.1f} s, total {result.total_seconds:.1f} s "
         f"({result.total_seconds / len(result.capture) * 1000:.0f} ms/view; + {result.import_seconds:.1f} s imports); "
         f"true depth {lo:.3g}-{hi:.3g} units"

@@ -3,7 +3,9 @@
 Colour: the hit's primitive id and barycentric (u, v) give the texture coordinate; the texture is
 sampled bilinearly from the mip level that matches the pixel footprint, then shaded with a fixed
 two-light Lambert model using the surface's own (outward) normal, so colour does not depend on the
-viewpoint. Depth: rays are K^-1 [x+0.5, y+0.5, 1] (unit z), so Open3D's hit distance *is* the
+viewpoint. ``--texture low`` keeps a faint texture and adds a point light whose Lambert term and
+distance falloff vary over every face (smooth shading, the only other cue); ``--texture none`` uses
+each material's mean colour with the fixed lights only (uniform per face, as a CAD render). Depth: rays are K^-1 [x+0.5, y+0.5, 1] (unit z), so Open3D's hit distance *is* the
 z-depth. Normals: face normals rotated into the OpenCV camera frame and flipped to face the camera.
 Rays that miss (outdoor sky) get depth 0, normal 0 and a sky colour.
 
@@ -37,13 +39,17 @@ from ..colmap_reader import write_colmap_capture
 from ..ground_truth import atomic_save_npy, atomic_write_text, read_ground_truth, write_ground_truth_json
 from ..nerfstudio_reader import write_nerfstudio_capture
 from .scenes import Scene, SceneMesh, build_scene
-from .textures import mip_pyramid, texture
+from .textures import TEXTURE_MODES, mip_pyramid, styled_texture
 
 LIGHTS = ((np.array([0.4, 0.3, 0.85]), 0.55), (np.array([-0.5, -0.6, 0.4]), 0.25))  # (direction to light, weight)
 AMBIENT = 0.35
 SKY_HORIZON = np.array([0.85, 0.90, 0.95], dtype=np.float32)
 SKY_ZENITH = np.array([0.35, 0.55, 0.90], dtype=np.float32)
 MISS_COLOUR = np.array([0.5, 0.5, 0.5], dtype=np.float32)
+POINT_LIGHT = (0.45, 0.35)
+"""--texture low: (weight of the point light, height above the scene's centre as a fraction of its extent)."""
+FACE_LIGHT_SHARE = 0.75
+"""--texture low: the fixed lights' share of the shading (the point light brings the rest)."""
 
 
 def pinhole_K(width: int, height: int, hfov_deg: float) -> np.ndarray:
@@ -55,8 +61,17 @@ def pinhole_K(width: int, height: int, hfov_deg: float) -> np.ndarray:
 class Renderer:
     """Ray casts one SceneMesh; `render` returns image, z-depth, camera-frame normals."""
 
-    def __init__(self, mesh: SceneMesh, sky: bool = False, nthreads: int = 0) -> None:
+    def __init__(self, mesh: SceneMesh, sky: bool = False, nthreads: int = 0, texture: str = "full") -> None:
         import open3d as o3d
+
+        if texture not in TEXTURE_MODES:
+            raise ValueError(f"--texture {texture!r}: use one of {', '.join(TEXTURE_MODES)}")
+        self.texture = texture
+        corners = mesh.vertices.reshape(-1, 3)
+        low, high = corners.min(axis=0), corners.max(axis=0)
+        # the point light of --texture low: above the middle of the scene, falloff over a quarter of its extent
+        self.light_position = (0.5 * (low + high) + np.array([0.0, 0.0, POINT_LIGHT[1] * (high[2] - low[2])]))
+        self.light_falloff = 0.25 * float(np.linalg.norm(high - low))
 
         count = len(mesh.vertices)
         self.scene = o3d.t.geometry.RaycastingScene(nthreads=nthreads)
@@ -78,7 +93,7 @@ class Renderer:
             np.log2(mesh.texel_density).astype(np.float32)[:, None], np.minimum(shade, 1.0)[:, None],
             mesh.material.astype(np.float32)[:, None],
         ], axis=1).astype(np.float32)  # [T, 12]
-        pyramids = [mip_pyramid(texture(m.name)) for m in mesh.materials]
+        pyramids = [mip_pyramid(styled_texture(m.name, texture)) for m in mesh.materials]
         self.sizes = np.array([p.shape[0] for p in pyramids[0]], dtype=np.int64)  # 256, 128, ..., 1
         blocks = [np.stack([p[level] for p in pyramids]).reshape(-1, 3) for level in range(len(self.sizes))]
         self.offsets = np.cumsum([0] + [len(b) for b in blocks[:-1]]).astype(np.int64)
@@ -117,6 +132,16 @@ class Renderer:
         bottom = c10 + (c11 - c10) * fx
         return top + (bottom - top) * fy
 
+    def _point_light(self, rays: np.ndarray, depth: np.ndarray, dirs_world: np.ndarray,
+                     normal_world: np.ndarray) -> np.ndarray:
+        """[N, 1] Lambert term x distance falloff of the point light at every hit (two-sided surfaces)."""
+        points = rays[:, :3] + depth[:, None] * dirs_world  # [N, 3] world hits (rays have unit z)
+        to_light = self.light_position.astype(np.float32) - points
+        distance = np.sqrt(np.einsum("ij,ij->i", to_light, to_light))
+        facing = np.where(np.einsum("ij,ij->i", normal_world, dirs_world) > 0, np.float32(-1.0), np.float32(1.0))
+        cos = np.clip(facing * np.einsum("ij,ij->i", normal_world, to_light) / np.maximum(distance, 1e-6), 0.0, None)
+        return (POINT_LIGHT[0] * cos / (1.0 + (distance / self.light_falloff) ** 2))[:, None].astype(np.float32)
+
     def render(self, K: np.ndarray, world_T_cam: np.ndarray, width: int, height: int) -> dict[str, np.ndarray]:
         """-> image [H, W, 3] uint8 RGB, depth [H, W] float32 (0 = miss), normals [H, W, 3] float32, valid [H, W]."""
         import open3d as o3d
@@ -148,7 +173,10 @@ class Renderer:
         footprint = np.log2(np.maximum(depth, 1e-6) * ray_len / (cos * np.float32(K[0, 0]))) + attr[:, 9]
         level = np.clip(np.rint(footprint), 0, len(self.sizes) - 1).astype(np.int64)
         albedo = self._sample(attr[:, 11].astype(np.int64), uv[:, 0], uv[:, 1], level)
-        colour = albedo[:, :3] * (attr[:, 10:11] / 255.0)
+        shade = attr[:, 10:11]
+        if self.texture == "low":
+            shade = np.minimum(FACE_LIGHT_SHARE * shade + self._point_light(rays, depth, dirs_world, normal_world), 1.0)
+        colour = albedo[:, :3] * (shade / 255.0)
         if not all_valid:
             miss = np.nonzero(~valid)[0]
             if self.sky:
@@ -263,12 +291,14 @@ def synthesize_capture(
     colmap: bool = True,
     overwrite: bool = False,
     nthreads: int = 0,
+    texture: str = "full",
 ) -> SynthResult:
     """Render and write a synthetic capture with ground truth to `out` (layout in the module docstring).
 
     `scale` multiplies every length written (poses, depths, mesh, points); `pose_noise` is the std of
     the translation noise in scene units before scaling (rotation std = pose_noise / typical scene
     depth, in radians) added to the *written* poses only; everything is deterministic for a `seed`.
+    `texture` (full, low, none) changes the images only (module docstring); ground truth is the same.
     """
     tick = time.perf_counter()
     import open3d  # noqa: F401  - seconds on a loaded machine; timed apart from the rendering
@@ -278,13 +308,15 @@ def synthesize_capture(
     out = Path(out)
     if views < 1 or width < 8 or height < 8 or scale <= 0 or pose_noise < 0:
         raise ValueError(f"need views >= 1, width/height >= 8, scale > 0, pose_noise >= 0 (got {views}, {width}x{height}, {scale}, {pose_noise})")
+    if texture not in TEXTURE_MODES:
+        raise ValueError(f"--texture {texture!r}: use one of {', '.join(TEXTURE_MODES)}")
     if (out / "transforms.json").exists() and not overwrite:
         raise CaptureError(f"{out} already holds a capture (transforms.json); pass --overwrite or choose another OUT")
     world = build_scene(scene, seed)
     trajectory = trajectory or world.default_trajectory
     true_poses = trajectory_poses(world, trajectory, views, seed)
     K = pinhole_K(width, height, hfov_deg)
-    renderer = Renderer(world.mesh, sky=world.sky, nthreads=nthreads)
+    renderer = Renderer(world.mesh, sky=world.sky, nthreads=nthreads, texture=texture)
     rng_points = np.random.default_rng([seed, 2])
     per_view = int(np.ceil(points / views))
     images_dir, depth_dir, normals_dir = out / "images", out / "ground_truth" / "depth", out / "ground_truth" / "normals"
@@ -327,7 +359,7 @@ def synthesize_capture(
     if colmap:
         write_colmap_capture(capture, out / "sparse" / "0", points_xyz=xyz, points_rgb=rgb)
     write_ground_truth_json(out, {
-        "scene": scene, "trajectory": trajectory, "seed": seed, "views": views, "width": width, "height": height,
+        "scene": scene, "texture": texture, "trajectory": trajectory, "seed": seed, "views": views, "width": width, "height": height,
         "scale": scale, "metres_per_unit": 1.0 / scale,
         "units": "capture units = metres x scale (every length: poses, depth, mesh, points)",
         "depth_dir": "ground_truth/depth", "normals_dir": "ground_truth/normals", "mesh": "ground_truth/mesh.ply",

@@ -3,6 +3,10 @@
 Every texture is a square float32 RGB image in [0, 1] of size TEXTURE_SIZE with a mip pyramid, so the
 renderer can pick a level from each pixel's footprint (no aliasing on far, high-frequency walls).
 Procedural textures use fixed generators, so a scene looks the same on every machine.
+
+``styled_texture(name, mode)`` gives the weak-texture variants of ``mvsa_splat synth --texture``:
+``full`` the texture itself, ``low`` its mean colour plus LOW_CONTRAST x its detail (a faint
+texture), ``none`` its mean colour only (uniform albedo, as a CAD render).
 """
 
 from __future__ import annotations
@@ -14,6 +18,9 @@ import cv2
 import numpy as np
 
 TEXTURE_SIZE = 256
+TEXTURE_MODES = ("full", "low", "none")
+LOW_CONTRAST = 0.12
+"""``low``: fraction of the texture's deviation from its mean colour that is kept."""
 
 
 @dataclass(frozen=True)
@@ -144,3 +151,16 @@ def mip_pyramid(image: np.ndarray) -> list[np.ndarray]:
         prev = levels[-1]
         levels.append(0.25 * (prev[0::2, 0::2] + prev[1::2, 0::2] + prev[0::2, 1::2] + prev[1::2, 1::2]))
     return levels
+
+
+def styled_texture(name: str, mode: str = "full") -> np.ndarray:
+    """Texture [S, S, 3] of ``name`` in a --texture mode: full, low (faint) or none (uniform mean colour)."""
+    if mode not in TEXTURE_MODES:
+        raise ValueError(f"unknown texture mode {mode!r}; use one of {', '.join(TEXTURE_MODES)}")
+    image = texture(name)
+    if mode == "full":
+        return image
+    mean = image.reshape(-1, 3).mean(axis=0)
+    if mode == "none":
+        return np.broadcast_to(mean, image.shape).astype(np.float32)
+    return (mean + LOW_CONTRAST * (image - mean)).clip(0.0, 1.0).astype(np.float32)
