@@ -14,9 +14,11 @@ match ``folder.glob(f".*{TMP_MARK}*")``.
 
 from __future__ import annotations
 
+import errno
 import itertools
 import json
 import os
+import shutil
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -26,7 +28,9 @@ import numpy as np
 
 __all__ = [
     "TMP_MARK",
+    "WriteError",
     "temporary_path",
+    "temporary_owner",
     "atomic_path",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -39,6 +43,51 @@ TMP_MARK = ".tmp-"
 
 # Threads of one process may write the same target at once: the pid alone would collide.
 _SERIAL = itertools.count()
+
+_FULL = (errno.ENOSPC, errno.EDQUOT)
+_DENIED = (errno.EACCES, errno.EPERM, errno.EROFS)
+
+
+class WriteError(OSError):
+    """A file could not be written; the message names it and says why (disk full, permission denied)."""
+
+    def __init__(self, code: int | None, message: str) -> None:
+        super().__init__(message)
+        self.errno = code
+        self.message = message
+
+    def __str__(self) -> str:  # OSError would print "[Errno N] None" once errno is set
+        return self.message
+
+
+def describe_write_error(path: Path, err: OSError) -> str:
+    """One line for a failed write of ``path``: disk full / permission denied / the OS's words.
+
+    numpy's ``tofile`` reports a full disk as ``"N requested and M written"`` without an errno, so
+    a short write is also read as a full disk when the file system has little space left.
+    """
+    folder = path.parent if path.parent.exists() else Path(".")
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        free = None
+    short_write = err.errno is None and "requested and" in str(err) and "written" in str(err)
+    if err.errno in _FULL or short_write:
+        room = "" if free is None else f" ({free / 2**20:.1f} MiB free)"
+        return f"{path}: the disk is full{room}; free some space or write to another folder, then rerun"
+    if err.errno in _DENIED:
+        what = "read-only file system" if err.errno == errno.EROFS else "permission denied"
+        return f"{path}: cannot write here ({what}); fix the folder's permissions or write to another folder"
+    return f"{path}: cannot be written ({err.strerror or err}); check the folder and the disk"
+
+
+def temporary_owner(path: str | os.PathLike) -> int | None:
+    """The process id in a temporary's name (``.<stem>.tmp-<pid>-<n><suffix>``), or None."""
+    name = Path(path).name
+    if TMP_MARK not in name:
+        return None
+    digits = name.split(TMP_MARK, 1)[1].split("-", 1)[0].split(".", 1)[0]
+    return int(digits) if digits.isdigit() else None
 
 
 def temporary_path(path: str | os.PathLike) -> Path:
@@ -64,7 +113,10 @@ def atomic_path(path: str | os.PathLike, *, fsync: bool = True) -> Iterator[Path
     that a crash cannot leave an empty file under the final name.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise WriteError(err.errno, describe_write_error(path, err)) from None
     tmp = temporary_path(path)
     try:
         yield tmp
@@ -73,6 +125,16 @@ def atomic_path(path: str | os.PathLike, *, fsync: bool = True) -> Iterator[Path
         if fsync:
             _fsync_file(tmp)
         os.replace(tmp, path)
+    except WriteError:
+        tmp.unlink(missing_ok=True)
+        raise
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        if isinstance(err, FileNotFoundError) and not path.parent.exists():
+            raise WriteError(err.errno, f"{path}: its folder was removed while it was written; rerun") from None
+        if isinstance(err, FileNotFoundError):
+            raise
+        raise WriteError(err.errno, describe_write_error(path, err)) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

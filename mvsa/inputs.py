@@ -195,3 +195,66 @@ def _inverse_pose(world_T_cam: torch.Tensor, dtype: torch.dtype) -> torch.Tensor
     """cam_T_world inverted in float64 (from the caller's precision), then cast, as the official
     dataset computes it."""
     return torch.linalg.inv(world_T_cam.double()).to(dtype)
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera checks of ``predict`` (named arguments; degenerate geometry would give a silent wrong depth)
+# ---------------------------------------------------------------------------------------------
+
+RIGID_TOL = 1e-3
+"""Max |R^T R - I| and |det R - 1| of a pose's rotation (a scaled rotation halves or doubles depth)."""
+
+
+def check_camera_ranks(K, ref_world_T_cam, src_world_T_cam, src_K, unbatched: bool) -> None:
+    """With an unbatched image ([3, H, W]) the cameras must be unbatched too (K [3, 3], poses
+    [4, 4] and [M, 4, 4]); otherwise the batch axis would be added twice."""
+    if not unbatched:
+        return
+    expected = {"K": (K, 2), "ref_world_T_cam": (ref_world_T_cam, 2), "src_world_T_cam": (src_world_T_cam, 3)}
+    if src_K is not None:
+        expected["src_K"] = (src_K, 3)
+    for name, (tensor, dims) in expected.items():
+        if tensor.dim() != dims:
+            shape = "[M, 4, 4]" if name == "src_world_T_cam" else "[M, 3, 3]" if name == "src_K" else \
+                "[4, 4]" if name == "ref_world_T_cam" else "[3, 3]"
+            raise MVSAInputError(
+                f"{name} has shape {tuple(tensor.shape)} but ref_image is unbatched ([3, H, W] / [H, W, 3]): "
+                f"pass {name} as {shape}, or batch every input (ref_image [B, 3, H, W], K [B, 3, 3], ...)"
+            )
+
+
+def check_camera_geometry(K, ref_world_T_cam, src_world_T_cam, src_K=None) -> None:
+    """Batched cameras ([B, 3|4, 3|4], [B, 4, 4], [B, M, 4, 4], [B, M, 3|4, 3|4]) that a depth can be
+    computed from: finite, positive focal lengths, rigid poses, sources away from the reference."""
+    intrinsics = {"K": K} if src_K is None else {"K": K, "src_K": src_K}
+    for name, matrix in intrinsics.items():
+        _check_finite(matrix, name)
+        focal = torch.stack([matrix[..., 0, 0], matrix[..., 1, 1]], -1)
+        if not bool((focal > 0).all()):
+            raise MVSAInputError(f"{name}: focal lengths fx, fy must be > 0, got {focal.reshape(-1, 2)[:4].tolist()} "
+                                 f"(K is [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] in pixels)")
+    for name, pose in (("ref_world_T_cam", ref_world_T_cam), ("src_world_T_cam", src_world_T_cam)):
+        _check_finite(pose, name)
+        rotation = pose[..., :3, :3].double()
+        eye = torch.eye(3, dtype=torch.float64, device=pose.device)
+        orth = (rotation.transpose(-1, -2) @ rotation - eye).abs().amax(dim=(-1, -2))
+        det = (torch.linalg.det(rotation) - 1).abs()
+        bottom = (pose[..., 3, :].double() - torch.tensor([0, 0, 0, 1.0], dtype=torch.float64,
+                                                           device=pose.device)).abs().amax(-1)
+        error = torch.maximum(torch.maximum(orth, det), bottom)
+        if bool((error > RIGID_TOL).any()):
+            raise MVSAInputError(
+                f"{name} is not a rigid camera-to-world transform (rotation not orthonormal with det +1, or "
+                f"bottom row not [0, 0, 0, 1]; error {float(error.max()):.3g} > {RIGID_TOL:g}); a scaled "
+                f"rotation changes the depth: pass unscaled rotations and put the scale in the translations"
+            )
+    ref_centre = ref_world_T_cam[:, None, :3, 3].double()  # [B, 1, 3]
+    offsets = (src_world_T_cam[..., :3, 3].double() - ref_centre).norm(dim=-1)  # [B, M]
+    scale = 1.0 + ref_centre.norm(dim=-1)  # [B, 1]
+    no_baseline = (offsets <= 1e-7 * scale).all(dim=1)  # [B]
+    if bool(no_baseline.any()):
+        batch = no_baseline.nonzero()[:, 0].tolist()
+        raise MVSAInputError(
+            f"src_world_T_cam: every source camera of batch entry {batch} sits at the reference camera centre "
+            f"(no baseline, depth cannot be triangulated); pass sources taken from other positions"
+        )

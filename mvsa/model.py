@@ -39,6 +39,8 @@ from mvsa.inputs import (
     _inverse_pose,
     _to_tensor,
     _warn_if_slow_cpu_bf16,
+    check_camera_geometry,
+    check_camera_ranks,
     images_channels_first,
 )
 from mvsa.prediction import MVSAPrediction
@@ -397,6 +399,7 @@ class MVSA(nn.Module):
         ref_world_T_cam = _to_tensor(ref_world_T_cam, "ref_world_T_cam")
         src_world_T_cam = _to_tensor(src_world_T_cam, "src_world_T_cam")
         src_K = None if src_K is None else _to_tensor(src_K, "src_K")
+        check_camera_ranks(K, ref_world_T_cam, src_world_T_cam, src_K, unbatched)
         if unbatched:
             K, ref_world_T_cam, src_world_T_cam = K[None], ref_world_T_cam[None], src_world_T_cam[None]
             src_K = None if src_K is None else src_K[None]
@@ -480,6 +483,7 @@ class MVSA(nn.Module):
             raise MVSAInputError(f"src_K must be [B, M, 3, 3] = [{B}, {M}, 3, 3], got {tuple(src_K.shape)}")
         for t, name in ((K, "K"), (ref_pose, "ref_world_T_cam"), (src_pose, "src_world_T_cam")):
             _check_finite(t, name)
+        check_camera_geometry(K, ref_pose, src_pose, src_K)  # fx > 0, rigid poses, a baseline
 
 
 # ---------------------------------------------------------------------------------------------

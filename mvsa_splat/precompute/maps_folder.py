@@ -9,21 +9,28 @@ Layout under the output folder (default ``CAPTURE/mvsa``)::
     preview/<stem>.jpg      image | depth | normals | confidence
     mvsa_index.json         settings, conventions, per-frame status, sources, depth ranges, timings
     .shards/rank-<r>.json   per-rank index while a run is going on (merged into mvsa_index.json)
+    .lock                   {"pid", "host", "started", "command"} of the one precompute writing here
 
 Every file is written to a temporary name in the same folder and renamed into place, so a killed
-run leaves either the complete file or none.
+run leaves either the complete file or none; ``--overwrite`` replaces each frame's files as the new
+ones are written, never by deleting first. One writer per folder: :meth:`MapsFolder.writer_lock`.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import socket
+import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from mvsa.atomic_io import TMP_MARK, atomic_save_npy, atomic_write_bytes, atomic_write_json
+from mvsa.atomic_io import TMP_MARK, atomic_save_npy, atomic_write_bytes, atomic_write_json, temporary_owner
 
 DEFAULT_DIR_NAME = "mvsa"
 """The maps folder of a capture unless told otherwise: ``CAPTURE/mvsa``."""
@@ -33,7 +40,9 @@ MAP_DIRS = {"depth": ".npy", "normal": ".npy", "confidence": ".npy", "preview": 
 STATUS_ORDER = {"pending": 0, "depth": 1, "done": 2}
 """Per-frame status: ``depth`` = phase 1 (depth + normal) written, ``done`` = confidence + preview too."""
 NORMAL_DTYPES = (np.float16, np.float32)
-REWRITE = "rerun `mvsa_splat precompute --overwrite` to rewrite it"
+MAP_DTYPES = {"depth": (np.float32,), "normal": NORMAL_DTYPES, "confidence": (np.float32,)}
+LOCK_NAME = ".lock"
+REWRITE = "rerun the same `mvsa_splat precompute` command: it redoes only the frames whose maps are bad"
 
 
 class IndexFileError(ValueError):
@@ -42,6 +51,10 @@ class IndexFileError(ValueError):
 
 class MapFileError(ValueError):
     """A map file that cannot be used (unreadable, wrong shape or dtype); the message names the file."""
+
+
+class MapsLockedError(RuntimeError):
+    """Another precompute is writing the same maps folder."""
 
 
 def read_json(path: Path) -> dict | None:
@@ -90,9 +103,40 @@ class MapsFolder:
         return sorted(path.stem for path in folder.glob(f"*{MAP_DIRS[kind]}")) if folder.is_dir() else []
 
     def frame_files_exist(self, stem: str, status: str) -> bool:
-        """The files a frame of that status has: depth + normal, and with "done" confidence + preview."""
-        kinds = ["depth", "normal"] + (["confidence", "preview"] if status == "done" else [])
-        return all(self.has(kind, stem) for kind in kinds)
+        """The files a frame of that status has, complete and valid (:meth:`frame_problem` is None):
+        depth + normal, and with "done" confidence + preview. A resumed run redoes the others."""
+        return self.frame_problem(stem, status) is None
+
+    def frame_problem(self, stem: str, status: str = "done", image_hw: tuple[int, int] | None = None) -> str | None:
+        """Why the maps of ``stem`` cannot be used (first problem, naming the file), or None.
+
+        Checks presence, the .npy header against the file size (truncation), dtype, shape (all maps
+        at one (H, W), ``image_hw`` when given) and finite values; a missing preview counts only
+        for "done"."""
+        kinds = ["depth", "normal"] + (["confidence"] if status == "done" else [])
+        hw = None if image_hw is None else tuple(int(v) for v in image_hw)
+        for kind in kinds:
+            path = self.path(kind, stem)
+            try:
+                array = self._load(path, kind)
+            except MapFileError as err:
+                return str(err)
+            shape = array.shape[:2]
+            expected_ndim = 3 if kind == "normal" else 2
+            if array.ndim != expected_ndim or (kind == "normal" and array.shape[-1] != 3):
+                return f"{path}: {kind} has shape {list(array.shape)}, expected {_layout(kind)}"
+            if hw is None:
+                hw = shape
+            elif shape != hw:
+                source = "the image" if image_hw is not None else f"depth/{stem}.npy"
+                return f"{path}: {kind} is {shape[1]}x{shape[0]} but {source} is {hw[1]}x{hw[0]}"
+            if not np.isfinite(array).all():
+                return f"{path}: {kind} holds NaN or infinite values"
+            if kind == "confidence" and (array.min() < 0 or array.max() > 1):
+                return f"{path}: confidence outside [0, 1]"
+        if status == "done" and not self.has("preview", stem):
+            return f"{self.path('preview', stem)}: missing"
+        return None
 
     # ------------------------------------------------------------------------------------ index
 
@@ -131,7 +175,8 @@ class MapsFolder:
             path.unlink(missing_ok=True)
 
     def clear(self) -> None:
-        """Remove what an earlier run wrote (only our own folders, names and extensions)."""
+        """Remove what an earlier run wrote (only our own folders, names and extensions). Precompute
+        never calls this (``--overwrite`` replaces frame by frame); it is for tests and tools."""
         for kind, ext in MAP_DIRS.items():
             folder = self.root / kind
             if folder.is_dir():
@@ -141,14 +186,71 @@ class MapsFolder:
         self.index_path.unlink(missing_ok=True)
 
     def remove_stale_temporaries(self) -> int:
-        """Delete temporaries left by killed runs (they never carry a final name)."""
+        """Delete temporaries left by killed runs (they never carry a final name); a temporary
+        whose writer (the pid in its name) still runs on this machine is left alone."""
         removed = 0
         for folder in [self.root, self.root / SHARD_DIR, *(self.root / name for name in MAP_DIRS)]:
             if folder.is_dir():
                 for path in folder.glob(f".*{TMP_MARK}*"):
+                    owner = temporary_owner(path)
+                    if owner is not None and owner != os.getpid() and process_alive(owner):
+                        continue
                     path.unlink(missing_ok=True)
                     removed += 1
         return removed
+
+    # ------------------------------------------------------------------------------------- lock
+
+    @property
+    def lock_path(self) -> Path:
+        return self.root / LOCK_NAME
+
+    def lock_holder(self) -> dict | None:
+        """The live writer recorded in the lock file, or None (no lock, or its process is gone)."""
+        try:
+            holder = json.loads(self.lock_path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError):
+            holder = {}
+        if not isinstance(holder, dict):
+            holder = {}
+        if holder.get("host") == socket.gethostname() and not process_alive(int(holder.get("pid", -1))):
+            return None  # its writer died (SIGKILL, power loss): the lock is stale
+        if not holder:  # unreadable and so of unknown age: stale after a minute
+            age = time.time() - self.lock_path.stat().st_mtime if self.lock_path.exists() else 1e9
+            return None if age > 60 else {"pid": "?", "host": "?", "started": "?"}
+        return holder
+
+    @contextmanager
+    def writer_lock(self) -> Iterator[None]:
+        """Hold ``<root>/.lock`` (pid, host, start time, command) while writing; MapsLockedError when
+        a live process holds it. A lock whose process is gone on this host is taken over."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        record = {"pid": os.getpid(), "host": socket.gethostname(), "started": now(),
+                  "command": " ".join(sys.argv)}
+        for _ in range(3):
+            try:
+                fd = os.open(self.lock_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                holder = self.lock_holder()
+                if holder is not None:
+                    raise MapsLockedError(_locked_message(self.root, holder)) from None
+                self.lock_path.unlink(missing_ok=True)  # stale; the O_EXCL create decides who wins
+                continue
+            with os.fdopen(fd, "w") as handle:
+                json.dump(record, handle)
+            break
+        else:
+            raise MapsLockedError(_locked_message(self.root, self.lock_holder() or {}))
+        try:
+            yield
+        finally:
+            try:
+                if json.loads(self.lock_path.read_text()).get("pid") == record["pid"]:
+                    self.lock_path.unlink()
+            except (OSError, ValueError):
+                pass
 
     # ------------------------------------------------------------------------------------- maps
 
@@ -168,6 +270,15 @@ class MapsFolder:
 
     def save_preview(self, stem: str, jpeg: bytes) -> None:
         atomic_write_bytes(self.path("preview", stem), jpeg)
+
+    def load_frame(self, stem: str, image_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(depth [H, W], normal [H, W, 3], confidence [H, W]) float32 of ``stem``, each checked against
+        the image's (H, W); MapFileError naming the file at fault (missing, truncated, wrong size)."""
+        problem = self.frame_problem(stem, "done", image_hw)
+        if problem is not None and not problem.endswith(": missing"):  # a missing preview is no reason
+            raise MapFileError(problem if REWRITE in problem else f"{problem}; {REWRITE}")
+        hw = tuple(image_hw)
+        return (self.load_depth(stem), self.load_normal(stem, hw), self.load_confidence(stem, hw))
 
     def load_depth(self, stem: str) -> np.ndarray:
         """depth [H, W] float32 (a stored [H, W, 1] is accepted); MapFileError for anything else."""
@@ -198,16 +309,70 @@ class MapsFolder:
         return array.astype(np.float32, copy=False)
 
     @staticmethod
-    def _load(path: Path) -> np.ndarray:
+    def _load(path: Path, kind: str | None = None) -> np.ndarray:
+        """The array in ``path``; with ``kind``, its dtype must be the one precompute writes."""
         if not path.is_file():
             raise MapFileError(f"{path}: no such map; run `mvsa_splat precompute` for this capture")
+        header = npy_header(path)
+        if isinstance(header, str):
+            raise MapFileError(f"{path}: {header}; {REWRITE}")
         try:
             array = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as err:
             raise MapFileError(f"{path}: not a readable .npy map ({err}); {REWRITE}") from None
         if not np.issubdtype(array.dtype, np.floating):
             raise MapFileError(f"{path}: expected floating-point values, got {array.dtype}; {REWRITE}")
+        if kind is not None and array.dtype not in [np.dtype(d) for d in MAP_DTYPES[kind]]:
+            allowed = " or ".join(np.dtype(d).name for d in MAP_DTYPES[kind])
+            raise MapFileError(f"{path}: {kind} is {array.dtype}, precompute writes {allowed}; {REWRITE}")
         return array
+
+
+def npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype] | str:
+    """(shape, dtype) from a .npy header, or what is wrong with the file (not .npy, truncated)."""
+    try:
+        with open(path, "rb") as handle:
+            version = np.lib.format.read_magic(handle)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read(handle)
+            offset = handle.tell()
+    except (OSError, ValueError, SyntaxError) as err:
+        return f"not a readable .npy map ({err})"
+    expected = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    size = path.stat().st_size
+    if size < expected:
+        return f"truncated ({size} of {expected} bytes; a killed writer or a full disk)"
+    return tuple(shape), dtype
+
+
+def _layout(kind: str) -> str:
+    return "[H, W, 3]" if kind == "normal" else "[H, W]"
+
+
+def process_alive(pid: int) -> bool:
+    """Whether a process with this id runs on this machine."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, under another user
+        return True
+    return True
+
+
+def _locked_message(root: Path, holder: dict) -> str:
+    return (f"{root} is being written by another precompute (pid {holder.get('pid', '?')} on "
+            f"{holder.get('host', '?')}, started {_when(holder.get('started'))}); wait for it to finish, "
+            f"use another --output, or delete {root / LOCK_NAME} if that process is gone")
+
+
+def _when(stamp) -> str:
+    try:
+        return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(stamp)))
+    except (TypeError, ValueError):
+        return "at an unknown time"
 
 
 def _checked(array: np.ndarray, ndim: int, kind: str, stem: str) -> np.ndarray:

@@ -33,12 +33,14 @@ import tyro
 
 from mvsa_splat import __version__
 from mvsa_splat.captures.selection import parse_every
+from mvsa_splat.captures.validate import capture_fingerprint  # noqa: F401 - also this module's API
 from mvsa_splat.precompute import distributed as dist_utils
 from mvsa_splat.precompute import maps_folder as pio
 from mvsa_splat.precompute.confidence import ConsistencyThresholds
 from mvsa_splat.precompute.feature_cache import FeatureCache
 from mvsa_splat.precompute.estimator import MissingCheckpointError, frame_stem
 from mvsa_splat.precompute.phases import phase_depth, phase_confidence
+from mvsa_splat.precompute.preflight import check_device, check_option_ranges, check_output_writable, writer_lock
 
 PIPELINE_VERSION = "mvsa-precompute/1"
 SIZE_MULTIPLE = 32
@@ -91,8 +93,9 @@ class PrecomputeConfig:
     frames: str = "all"
     """Frames to process: all, A:B[:S] (slice of the capture's frame order), every:K, or a comma list of indices/stems."""
     overwrite: bool = False
-    """Discard earlier outputs in the output folder and recompute; needed when a setting the maps depend on
-    changed (model, checkpoint, resolution, sources, precision, thresholds; not --frames/--device/--batch-size)."""
+    """Recompute the selected frames even where maps exist, replacing each frame's files as its new ones are
+    written (nothing is deleted first); needed when a setting the maps depend on changed (model, checkpoint,
+    resolution, sources, precision, thresholds; not --frames/--device/--batch-size)."""
     confidence_rel_depth: float = 0.03
     """A source view agrees when the round-trip depth differs by at most this fraction."""
     confidence_reproj_px: float = 1.5
@@ -113,6 +116,9 @@ class PrecomputeConfig:
     """Width of each of the four preview panels."""
     progress: bool = True
     """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        check_option_ranges(self)
 
 
 @dataclass
@@ -194,14 +200,6 @@ def parse_frames(selection: str, stems: list[str]) -> list[int]:
         raise SelectionError(f"--frames {selection!r}: expected all, A:B[:S], every:K or a comma list") from None
 
 
-def capture_fingerprint(poses: np.ndarray, Ks: list[np.ndarray], stems: list[str]) -> str:
-    digest = hashlib.sha256()
-    digest.update(json.dumps(stems).encode())
-    digest.update(np.ascontiguousarray(poses, dtype=np.float64).tobytes())
-    digest.update(np.ascontiguousarray(np.stack(Ks), dtype=np.float64).tobytes())
-    return digest.hexdigest()[:16]
-
-
 def settings_hash(settings: dict) -> str:
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
@@ -228,15 +226,19 @@ CONVENTIONS = {
 def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None = None) -> PrecomputeSummary:
     """Run both phases (see the module docstring); ``model``/``model_info``: an already built
     estimator and the description of its weights instead of ``--checkpoint`` (benchmarks)."""
-    from mvsa_splat.captures import load_capture
+    from mvsa_splat.captures.validate import validate_capture
     from mvsa_splat.precompute.estimator import build_estimator
 
+    # everything is checked (options, device, capture, output folder, checkpoint, settings) before
+    # anything is written; --overwrite then replaces each frame's files as its new ones are written
+    check_option_ranges(config)
+    check_device(config.device)
     if config.num_threads:
         torch.set_num_threads(config.num_threads)
     rank = dist_utils.setup(config.device)
     started = time.perf_counter()
     try:
-        capture = load_capture(config.data)
+        capture = validate_capture(config.data, decode_images=rank.is_main)
         frames = list(capture.frames)
         stems = [frame_stem(f) for f in frames]
         if len(frames) < 2:
@@ -244,45 +246,53 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         poses = np.stack([np.asarray(f.world_T_cam, dtype=np.float64) for f in frames])  # [N, 4, 4]
         selected = parse_frames(config.frames, stems)
         maps = output_folder(config)
+        check_output_writable(maps, [frames[i] for i in selected], rank)
         max_pixels = budget_pixels(config, frames[0])
         resolution_hw = model_resolution((frames[0].width, frames[0].height), budget_text(config), max_pixels,
                                          config.keep_aspect)
+        sources = select_all(poses, selected, config.num_sources)
         cache = FeatureCache(config.cache_mb * 2**20)
         estimator = build_estimator(config.model, config.checkpoint, resolution_hw,
                                     dist_utils.rank_device(config.device, rank), config.precision,
                                     config.sky_threshold, cache, model, model_info)
         settings = _settings(config, estimator, resolution_hw, poses, frames, stems)
         digest = settings_hash(settings)
-        _check_settings(maps, settings, digest, config.overwrite, rank)
-        thresholds = ConsistencyThresholds(config.confidence_rel_depth, config.confidence_reproj_px)
-        ctx = RunContext(config, capture, frames, stems, poses, maps, estimator, cache, rank, digest,
-                         _header(config, settings, digest, estimator, max_pixels), select_all(poses, selected, config.num_sources),
-                         thresholds)
-        mine = dist_utils.shard(selected, rank)
-        summary = PrecomputeSummary(output=maps.root, index_path=maps.index_path, frames=len(selected))
-        try:
-            t0, c0 = time.perf_counter(), time.process_time()
-            summary.depth_computed, summary.depth_skipped = phase_depth(ctx, mine)
-            summary.seconds.update(depth=round(time.perf_counter() - t0, 3), depth_cpu=round(time.process_time() - c0, 3))
-            dist_utils.barrier(rank)  # the second phase reads every rank's depths
-            t0, c0 = time.perf_counter(), time.process_time()
-            summary.confidence_computed, summary.confidence_skipped = phase_confidence(ctx, mine)
-            summary.seconds.update(confidence=round(time.perf_counter() - t0, 3),
-                                   confidence_cpu=round(time.process_time() - c0, 3))
-            dist_utils.barrier(rank)
-        except KeyboardInterrupt:
-            ctx.save_shard()
-            if not rank.distributed:
-                ctx.write_merged_index(summary, interrupted=True)
-            print("mvsa_splat precompute: interrupted; finished frames are kept, rerun the same command to resume")
-            raise
-        summary.seconds["total"] = round(time.perf_counter() - started, 3)
-        summary.cache = cache.stats()
-        if rank.is_main:
-            ctx.write_merged_index(summary)
-        return summary
+        with writer_lock(maps, rank):
+            _check_settings(maps, settings, digest, config.overwrite, rank)
+            thresholds = ConsistencyThresholds(config.confidence_rel_depth, config.confidence_reproj_px)
+            ctx = RunContext(config, capture, frames, stems, poses, maps, estimator, cache, rank, digest,
+                             _header(config, settings, digest, estimator, max_pixels), sources, thresholds)
+            return _run_phases(ctx, selected, started)
     finally:
         dist_utils.teardown(rank)
+
+
+def _run_phases(ctx: "RunContext", selected: list[int], started: float) -> PrecomputeSummary:
+    """Both phases over this rank's frames, the merged index at the end (rank 0)."""
+    rank, maps, cache = ctx.rank, ctx.maps, ctx.cache
+    mine = dist_utils.shard(selected, rank)
+    summary = PrecomputeSummary(output=maps.root, index_path=maps.index_path, frames=len(selected))
+    try:
+        t0, c0 = time.perf_counter(), time.process_time()
+        summary.depth_computed, summary.depth_skipped = phase_depth(ctx, mine)
+        summary.seconds.update(depth=round(time.perf_counter() - t0, 3), depth_cpu=round(time.process_time() - c0, 3))
+        dist_utils.barrier(rank)  # the second phase reads every rank's depths
+        t0, c0 = time.perf_counter(), time.process_time()
+        summary.confidence_computed, summary.confidence_skipped = phase_confidence(ctx, mine)
+        summary.seconds.update(confidence=round(time.perf_counter() - t0, 3),
+                               confidence_cpu=round(time.process_time() - c0, 3))
+        dist_utils.barrier(rank)
+    except KeyboardInterrupt:
+        ctx.save_shard()
+        if not rank.distributed:
+            ctx.write_merged_index(summary, interrupted=True)
+        print("mvsa_splat precompute: interrupted; finished frames are kept, rerun the same command to resume")
+        raise
+    summary.seconds["total"] = round(time.perf_counter() - started, 3)
+    summary.cache = cache.stats()
+    if rank.is_main:
+        ctx.write_merged_index(summary)
+    return summary
 
 
 def budget_text(config: PrecomputeConfig) -> str:
@@ -356,7 +366,8 @@ def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator, ma
 
 
 def _check_settings(maps: pio.MapsFolder, settings: dict, digest: str, overwrite: bool, rank) -> None:
-    """Refuse results made with other settings unless --overwrite (which clears them, on rank 0)."""
+    """Refuse results made with other settings unless --overwrite. Nothing is deleted: --overwrite
+    drops only the old shard indices (this run's frames replace the maps one by one)."""
     problem = None
     if not overwrite:
         for path, index in maps.read_all_indices():
@@ -367,12 +378,9 @@ def _check_settings(maps: pio.MapsFolder, settings: dict, digest: str, overwrite
                 break
     if not dist_utils.all_ok(rank, problem is None):
         raise SettingsChangedError(problem or "another rank found results made with other settings; see its message")
-    if overwrite:
-        dist_utils.barrier(rank)
-        if rank.is_main:
-            maps.clear()
-        dist_utils.barrier(rank)
     if rank.is_main:
+        if overwrite:
+            maps.remove_shards()
         maps.remove_stale_temporaries()
     dist_utils.barrier(rank)
 
@@ -395,8 +403,12 @@ class RunContext:
     entries: dict[str, dict] = field(default_factory=dict)  # this rank's frame entries
 
     def known_entries(self) -> dict[str, dict]:
-        """Every entry with our settings in the merged index and all shard indices."""
-        indices = [content for _, content in self.maps.read_all_indices()]
+        """Every entry with our settings in the merged index and all shard indices (with --overwrite
+        only this run's shards: every selected frame is recomputed)."""
+        if self.config.overwrite:
+            indices = [pio.read_json(path) or {} for path in self.maps.shard_paths()]
+        else:
+            indices = [content for _, content in self.maps.read_all_indices()]
         merged = pio.merge_frame_entries(indices, self.settings_hash)
         merged.update(pio.merge_frame_entries([{"frames": self.entries}], self.settings_hash))
         return merged
@@ -428,15 +440,17 @@ def _input_errors() -> tuple[type[BaseException], ...]:
     from mvsa.frames import SourceSelectionError
     from mvsa.config import MVSAInputError
     from mvsa_splat.captures import CaptureError
+    from mvsa.atomic_io import WriteError
     from mvsa_splat.precompute.estimator import FrameImageError
 
-    return (PrecomputeInputError, pio.IndexFileError, pio.MapFileError, CheckpointError, SourceSelectionError,
-            MVSAInputError, CaptureError, FrameImageError)  # MVSAInputError covers the plane sweep's
+    return (PrecomputeInputError, pio.IndexFileError, pio.MapFileError, pio.MapsLockedError, CheckpointError,
+            SourceSelectionError, MVSAInputError, CaptureError, FrameImageError,
+            WriteError)  # MVSAInputError covers the plane sweep's
 
 
 def main(argv: list[str] | None = None, prog: str = "mvsa_splat precompute") -> PrecomputeSummary | None:
-    config = tyro.cli(PrecomputeConfig, args=argv, prog=prog)
     try:
+        config = tyro.cli(PrecomputeConfig, args=argv, prog=prog)
         summary = run_precompute(config)
     except KeyboardInterrupt:
         raise SystemExit(130)
