@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import os
 import threading
+import warnings
 import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -103,6 +104,11 @@ def _torch_load(path: Path) -> Any:
     with open(path, "rb") as f:
         head = f.read(4)
     if not zipfile.is_zipfile(path):
+        if head == b"PK\x03\x04":  # a zip's first record without its closing directory
+            raise CheckpointError(
+                f"{path} is incomplete: a zip archive whose end is missing ({path.stat().st_size} bytes; "
+                f"a half-finished download or copy); download or copy the checkpoint again"
+            )
         if head[:1] == b"\x80":
             raise CheckpointError(
                 f"{path} is a plain pickle or a legacy (torch < 1.6) file, not a torch zip "
@@ -145,6 +151,32 @@ def _torch_load(path: Path) -> Any:
         f"{path} could not be read as a torch checkpoint ({type(last_error).__name__}: "
         f"{last_error}); is the file complete?"
     ) from last_error
+
+
+def _float32_and_finite(state_dict: dict[str, Any], path: Path) -> dict[str, Any]:
+    """Floating tensors as float32 (fp16/bf16/fp64 converted with one warning: the model computes
+    in float32); CheckpointError naming the tensors that hold NaN or inf (they would give NaN depth)."""
+    converted: dict[str, int] = {}
+    bad: list[str] = []
+    out = {}
+    for key, value in state_dict.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point():
+            if value.dtype != torch.float32:
+                converted[str(value.dtype).replace("torch.", "")] = converted.get(str(value.dtype).replace("torch.", ""), 0) + 1
+                value = value.float()
+            if not bool(torch.isfinite(value).all()):
+                bad.append(key)
+        out[key] = value
+    if bad:
+        raise CheckpointError(
+            f"{path} holds NaN or infinite weights in {_describe_keys(bad, 4)}; the file is damaged or "
+            f"from a diverged training run: use another checkpoint"
+        )
+    if converted:
+        kinds = ", ".join(f"{n} {dtype}" for dtype, n in converted.items())
+        warnings.warn(f"{path}: converted {kinds} tensors to float32 (the model runs in float32)",
+                      RuntimeWarning, stacklevel=3)
+    return out
 
 
 def _strip_prefix(state_dict: dict[str, Any]) -> dict[str, Any]:
@@ -248,6 +280,7 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], C
     dropped = [k for k in state_dict if k.startswith(DROPPED_PREFIXES)]
     for k in dropped:
         del state_dict[k]
+    state_dict = _float32_and_finite(state_dict, path)
 
     if resolution is None and options:
         h, w = options.get("image_height"), options.get("image_width")

@@ -57,6 +57,33 @@ class DemoConfig:
     """Seed of the synthetic capture."""
     fresh: bool = False
     """Redo every step even if its result exists."""
+    debug: bool = False
+    """Show the Python traceback of a failure (default: one line naming the option or file)."""
+
+    def __post_init__(self) -> None:
+        check_demo_options(self)
+
+
+class DemoInputError(ValueError):
+    """A demo option that cannot be used (the message names it and its allowed values)."""
+
+
+def check_demo_options(config: DemoConfig) -> None:
+    """Every option usable before the first step runs (the steps would fail minutes later)."""
+    scenes = ("room", "objects", "outdoor")
+    if config.scene not in scenes:
+        raise DemoInputError(f"--scene {config.scene!r}: one of {', '.join(scenes)}")
+    for flag, value, low in (("--views", config.views, 2), ("--width", config.width, 32),
+                             ("--height", config.height, 32), ("--iterations", config.iterations, 1)):
+        if value < low:
+            raise DemoInputError(f"{flag} {value}: must be >= {low}")
+    if not config.max_depth > 0:
+        raise DemoInputError(f"--max-depth {config.max_depth}: must be > 0 (capture units)")
+    if config.device not in ("auto", "cpu") and not config.device.startswith("cuda"):
+        raise DemoInputError(f"--device {config.device!r}: cpu, cuda[:N] or auto")
+    if config.checkpoint is not None and not Path(config.checkpoint).is_file():
+        raise DemoInputError(f"--checkpoint {config.checkpoint}: no such file; pass the path of "
+                             f"mvsanywhere_hero.ckpt, or leave it out to use the plane sweep")
 
 
 def _device(name: str) -> str:
@@ -199,4 +226,10 @@ def run(config: DemoConfig) -> dict:
 
 
 def main(argv: list[str] | None = None, prog: str = "mvsa_splat demo") -> None:
-    run(tyro.cli(DemoConfig, args=argv, prog=prog))
+    config = tyro.cli(DemoConfig, args=argv, prog=prog)
+    try:
+        run(config)
+    except (OSError, ValueError) as err:  # a step's own failure already ends in SystemExit with its log
+        if config.debug:
+            raise
+        raise SystemExit(f"{prog}: {err} (--debug shows the traceback)") from None

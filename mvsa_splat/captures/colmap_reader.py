@@ -67,7 +67,7 @@ def _camera_params(camera: Any, where: str) -> tuple[np.ndarray, str, np.ndarray
 
     try:
         params = parse_colmap_camera_params(camera)
-    except (NotImplementedError, IndexError) as err:
+    except (NotImplementedError, IndexError, KeyError, TypeError, ValueError) as err:
         raise CaptureError(
             f"{where}: COLMAP camera {camera.id} has model {camera.model!r}, which is not supported ({err}); "
             "use PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV or OPENCV_FISHEYE (or run colmap image_undistorter)"
@@ -77,6 +77,11 @@ def _camera_params(camera: Any, where: str) -> tuple[np.ndarray, str, np.ndarray
     if model == "OPENCV" and not np.any(distortion != 0.0):
         model = "PINHOLE"
     K = intrinsics_matrix(params["fl_x"], params["fl_y"], params["cx"], params["cy"])
+    if not (np.isfinite(K).all() and np.isfinite(distortion).all()) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise CaptureError(f"{where}: COLMAP camera {camera.id} has non-finite or non-positive parameters "
+                           f"{np.asarray(camera.params).tolist()}; fix the camera in the model")
+    if int(camera.width) < 1 or int(camera.height) < 1:
+        raise CaptureError(f"{where}: COLMAP camera {camera.id} is {camera.width}x{camera.height} pixels; fix its size")
     return K, model, distortion
 
 

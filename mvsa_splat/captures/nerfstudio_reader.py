@@ -43,11 +43,11 @@ def _distortion(source: dict[str, Any], where: str) -> np.ndarray:
     that the two agree.)
     """
     if "distortion_params" in source:
-        params = np.asarray(source["distortion_params"], dtype=np.float64).ravel()
+        params = _numbers(source["distortion_params"], where, "distortion_params").ravel()
         if params.shape != (6,) or not np.isfinite(params).all():
             raise CaptureError(f"{where}: distortion_params must be 6 finite numbers [k1, k2, k3, k4, p1, p2]; fix it")
         return params
-    params = np.array([float(source.get(key, 0.0)) for key in _DISTORTION_KEYS], dtype=np.float64)
+    params = np.array([_number(source.get(key, 0.0), where, key) for key in _DISTORTION_KEYS], dtype=np.float64)
     if not np.isfinite(params).all():
         raise CaptureError(f"{where}: distortion k1..k4/p1/p2 are not finite; fix them")
     return params
@@ -102,8 +102,35 @@ def check_unique_stems(frames: list[Frame], where: str) -> None:
         seen[frame.stem] = frame.image_path
 
 
+def _number(value: Any, where: str, key: str) -> float:
+    """A JSON number (not a string, bool or list), else CaptureError naming the key."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise CaptureError(f"{where}: {key!r} is {value!r}, not a number; write it as a JSON number")
+    return float(value)
+
+
+def _numbers(value: Any, where: str, key: str) -> np.ndarray:
+    """A (nested) list of JSON numbers as float64, else CaptureError naming the key."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CaptureError(f"{where}: {key!r} must be a list of numbers, got {str(value)[:60]}") from None
+    if array.dtype == object:
+        raise CaptureError(f"{where}: {key!r} must be a list of numbers, got {str(value)[:60]}")
+    return array
+
+
+def _optional_path(root: Path, source: dict[str, Any], key: str, where: str) -> Path | None:
+    value = source.get(key)
+    if not value:
+        return None
+    if not isinstance(value, str):
+        raise CaptureError(f"{where}: {key!r} must be a path string, got {value!r}")
+    return root / value
+
+
 def _as_4x4(matrix: Any, where: str) -> np.ndarray:
-    array = np.asarray(matrix, dtype=np.float64)
+    array = _numbers(matrix, where, "matrix")
     if array.shape == (3, 4):
         array = np.concatenate([array, [[0.0, 0.0, 0.0, 1.0]]], axis=0)
     if array.shape != (4, 4):
@@ -120,27 +147,43 @@ def read_nerfstudio(path: Path, check_images: bool = True) -> Capture:
     root = json_path.parent
     try:
         meta = json.loads(json_path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise CaptureError(f"{json_path}: not valid JSON ({err}); fix the file") from err
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CaptureError(f"{json_path}: not valid JSON ({err}); fix the file") from None
+    except OSError as err:
+        raise CaptureError(f"{json_path}: cannot be read ({err.strerror or err}); check its permissions") from None
+    if not isinstance(meta, dict):
+        raise CaptureError(f"{json_path}: the top level is a JSON {type(meta).__name__}, expected an object "
+                           f"with 'frames' and the camera keys (as ns-process-data writes it)")
     raw_frames = meta.get("frames") or []
+    if not isinstance(raw_frames, list):
+        raise CaptureError(f"{json_path}: 'frames' must be a list of frame objects, got {type(raw_frames).__name__}")
     if not raw_frames:
         raise CaptureError(f"{json_path}: has no frames; add a 'frames' list (ns-process-data writes one)")
 
     distortion_shared = any(key in meta for key in (*_DISTORTION_KEYS, "distortion_params"))
     frames = []
+    seen_paths: dict[str, int] = {}
     for index, raw in enumerate(raw_frames):
+        if not isinstance(raw, dict):
+            raise CaptureError(f"{json_path} frame {index}: expected an object with file_path and "
+                               f"transform_matrix, got {type(raw).__name__}")
         file_path = raw.get("file_path")
         where = f"{json_path} frame {index}" + (f" ({file_path})" if file_path else "")
-        if not file_path:
-            raise CaptureError(f"{where}: no file_path; add the image path relative to {root}")
+        if not file_path or not isinstance(file_path, str):
+            raise CaptureError(f"{where}: no file_path string; add the image path relative to {root}")
+        if file_path in seen_paths:
+            raise CaptureError(f"{where}: the same file_path as frame {seen_paths[file_path]}; remove the duplicate")
+        seen_paths[file_path] = index
         values = {}
         for key in _INTRINSIC_KEYS:
             value = raw.get(key, meta.get(key))
             if value is None:
                 raise CaptureError(f"{where}: no {key!r} (neither in the frame nor at the top level); add fl_x, fl_y, cx, cy, w, h")
-            values[key] = float(value)
+            values[key] = _number(value, where, key)
         if not np.isfinite(list(values.values())).all() or values["fl_x"] <= 0 or values["fl_y"] <= 0:
             raise CaptureError(f"{where}: intrinsics {values} are not finite positive focal lengths; fix them")
+        if values["w"] != int(values["w"]) or values["h"] != int(values["h"]) or values["w"] < 1 or values["h"] < 1:
+            raise CaptureError(f"{where}: w, h = {values['w']}, {values['h']} must be positive whole pixel counts")
         distortion = _distortion(meta if distortion_shared else raw, where)
         camera_model = _camera_model({**meta, **({"camera_model": raw["camera_model"]} if "camera_model" in raw else {})},
                                      distortion, where)
@@ -160,8 +203,8 @@ def read_nerfstudio(path: Path, check_images: bool = True) -> Capture:
                 world_T_cam=world_T_cam,
                 camera_model=camera_model,
                 distortion=distortion if camera_model != "PINHOLE" else np.zeros(6),
-                mask_path=root / raw["mask_path"] if raw.get("mask_path") else None,
-                depth_path=root / raw["depth_file_path"] if raw.get("depth_file_path") else None,
+                mask_path=_optional_path(root, raw, "mask_path", where),
+                depth_path=_optional_path(root, raw, "depth_file_path", where),
                 colmap_image_id=raw.get("colmap_im_id"),
             )
         )
@@ -181,9 +224,9 @@ def read_nerfstudio(path: Path, check_images: bool = True) -> Capture:
         root=root,
         source="nerfstudio",
         applied_transform=applied_transform,
-        applied_scale=float(meta["applied_scale"]) if "applied_scale" in meta else None,
+        applied_scale=_number(meta["applied_scale"], str(json_path), "applied_scale") if "applied_scale" in meta else None,
         metres_per_unit=None if ground_truth is None else ground_truth.info.get("metres_per_unit"),
-        ply_path=root / meta["ply_file_path"] if meta.get("ply_file_path") else None,
+        ply_path=_optional_path(root, meta, "ply_file_path", str(json_path)),
         ground_truth=ground_truth,
         metadata={"transforms_path": str(json_path), "applied_transform_assumed": assumed},
     )

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import shlex
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,6 +88,10 @@ class MapsCheck:
     """Stem -> what is wrong with its files (naming the file)."""
     command: str = ""
     """The precompute command that (re)computes exactly the missing and bad frames."""
+    views: int = 0
+    """Number of views checked."""
+    folder: str = ""
+    """The maps folder checked."""
 
     @property
     def ok(self) -> bool:
@@ -104,8 +109,8 @@ class MapsCheck:
         shown = ", ".join(self.frames[:8]) + (", ..." if len(self.frames) > 8 else "")
         first = next(iter(self.bad.values()), None)
         detail = f" (e.g. {first})" if first else ""
-        return (f"{len(self.frames)} frames have no complete MVSA maps: {shown}{detail}; recompute only "
-                f"those with `{self.command}`")
+        return (f"{len(self.frames)} of {self.views} training views have no complete MVSA maps in {self.folder}: "
+                f"{shown}{detail}; recompute only those with `{self.command}`")
 
 
 def recompute_command(data: Path, maps_root: Path, index: dict | None, stems: list[str] | None,
@@ -144,7 +149,7 @@ def check_maps(maps, capture: Capture, data: Path, stems: list[str] | None = Non
     default_root = (data.parent if data.suffix == ".json" else data) / "mvsa"
     frames = {frame.stem: frame for frame in capture.frames}
     wanted = list(frames) if stems is None else list(stems)
-    check = MapsCheck()
+    check = MapsCheck(views=len(wanted), folder=str(maps.root))
     try:
         index = maps.read_index()
     except IndexFileError as err:
@@ -179,7 +184,7 @@ def check_maps(maps, capture: Capture, data: Path, stems: list[str] | None = Non
         image_hw = None if frame is None else (frame.height, frame.width)
         problem = maps.frame_problem(stem, "done", image_hw)
         if problem is not None and not problem.endswith(": missing"):  # previews are not needed
-            check.bad[stem] = problem.split("; rerun")[0]
+            check.bad[stem] = re.sub(r";\s+(re)?run .*$", "", problem)
     if check.frames:
         check.command = recompute_command(data, maps.root, index, check.frames, default_root)
     return check

@@ -296,10 +296,29 @@ def print_table(results: Sequence[MeshComparison], threshold: float) -> None:
     console.print(table)
 
 
+def check_report_folder(folder: Path) -> None:
+    """--report names a folder that exists or can be made, and can be written to."""
+    import tempfile
+
+    from mvsa.atomic_io import describe_write_error
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"--report {folder}: exists and is not a folder; pass a folder (it gets metrics.json, "
+                         f"report.html, ...) or remove the file")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
+            pass
+    except OSError as err:
+        raise ValueError(f"--report {describe_write_error(folder, err)}") from None
+
+
 def run(config: CompareConfig) -> dict[str, dict[str, float]]:
     """Compare, write the report folder, print the table; returns metrics.json's content."""
     from mvsa_splat.meshing import report
 
+    check_report_folder(config.report)  # before the comparison, which can take minutes
     results, settings = compare_meshes(config)
     config.report.mkdir(parents=True, exist_ok=True)
     metrics = metrics_dict(results)
@@ -323,7 +342,7 @@ def main(argv: list[str] | None = None, prog: str = "mvsa_splat compare") -> Non
     config = tyro.cli(CompareConfig, args=argv, prog=prog, description=__doc__.split("\n\n")[0])
     try:
         run(config)
-    except (MeshFileError, CullingError, FileNotFoundError, ValueError) as error:
+    except (MeshFileError, CullingError, FileNotFoundError, ValueError, OSError) as error:
         raise SystemExit(f"{prog}: error: {error}") from None
 
 

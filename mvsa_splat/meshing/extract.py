@@ -388,5 +388,5 @@ def main(argv: list[str] | None = None, prog: str = "mvsa_splat mesh") -> None:
     config = tyro.cli(MeshConfig, args=argv, prog=prog)
     try:
         run(config)
-    except (MeshError, FileNotFoundError, ValueError) as err:  # ConsistencyError and FusionError are ValueErrors
+    except (MeshError, OSError, ValueError) as err:  # ConsistencyError, FusionError, MapFileError: ValueErrors
         raise SystemExit(f"mvsa_splat mesh: {err}") from None

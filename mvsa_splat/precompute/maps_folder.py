@@ -61,11 +61,15 @@ def read_json(path: Path) -> dict | None:
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+        content = json.loads(path.read_text())
+    except (OSError, ValueError) as err:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         raise IndexFileError(
             f"{path}: not a readable mvsa index ({err}); delete it or rerun with --overwrite"
         ) from None
+    if not isinstance(content, dict):
+        raise IndexFileError(f"{path}: not an mvsa index (a JSON {type(content).__name__}, expected an object); "
+                             f"delete it or rerun with --overwrite")
+    return content
 
 
 @dataclass(frozen=True)
@@ -318,7 +322,7 @@ class MapsFolder:
             raise MapFileError(f"{path}: {header}; {REWRITE}")
         try:
             array = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as err:
+        except (OSError, ValueError, EOFError, SyntaxError) as err:
             raise MapFileError(f"{path}: not a readable .npy map ({err}); {REWRITE}") from None
         if not np.issubdtype(array.dtype, np.floating):
             raise MapFileError(f"{path}: expected floating-point values, got {array.dtype}; {REWRITE}")
@@ -336,7 +340,7 @@ def npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype] | str:
             read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             shape, _, dtype = read(handle)
             offset = handle.tell()
-    except (OSError, ValueError, SyntaxError) as err:
+    except (OSError, ValueError, EOFError, SyntaxError, TypeError) as err:
         return f"not a readable .npy map ({err})"
     expected = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     size = path.stat().st_size

@@ -30,7 +30,8 @@ from nerfstudio.data.dataparsers.base_dataparser import DataparserOutputs
 from nerfstudio.data.datasets.base_dataset import InputDataset
 
 from mvsa_splat.captures.dataparser import dataparser_map
-from mvsa_splat.precompute.maps_folder import MapsFolder
+from mvsa_splat.captures.validate import MapsCheck, check_maps, fingerprint_of, validate_capture
+from mvsa_splat.precompute.maps_folder import IndexFileError, MapFileError, MapsFolder
 from mvsa_splat.splat.seeding import SEED_SHAPES_KEY, SeedError, SeedView, merge_seed_points, resolve_seed_mode, seed_from_views
 
 MAP_KEYS = ("mvsa_depth", "mvsa_normal", "mvsa_confidence")
@@ -63,6 +64,8 @@ class MapsCoverage:
     """The depth maps of training views that do not exist."""
     distorted: bool
     """The cameras are distorted (nerfstudio undistorts and crops their images; maps cannot line up)."""
+    check: Optional[MapsCheck] = None
+    """Whether the maps belong to the capture (captures.validate.check_maps), when a maps folder exists."""
 
     def problem(self) -> Optional[Exception]:
         """The error to raise when training needs the maps; None when every training view has them."""
@@ -72,6 +75,10 @@ class MapsCoverage:
                 f"{self.capture}: distorted cameras are not supported by mvsa-splatfacto yet; undistort the "
                 f"capture to PINHOLE first (e.g. COLMAP image_undistorter), then run `mvsa_splat precompute` ({plain})"
             )
+        if self.check is not None and self.check.foreign is not None:
+            return BadMVSAMapError(f"{self.check.foreign} ({plain})")
+        if self.check is not None and self.check.problem() is not None:
+            return MissingMVSAMapsError(f"{self.check.problem()} ({plain})")
         if self.missing:
             return MissingMVSAMapsError(
                 f"{len(self.missing)} of {self.views} training views have no MVSA depth in {self.folder} "
@@ -79,6 +86,34 @@ class MapsCoverage:
                 f"pass the maps folder with --pipeline.datamanager.mvsa-dir, {plain}"
             )
         return None
+
+
+USER_ERRORS = (BadMVSAMapError, MissingMVSAMapsError, MapFileError, IndexFileError, SeedError)
+"""Errors of ours whose message says what is wrong and how to fix it (and captures.CaptureError)."""
+
+
+def install_one_line_errors() -> None:
+    """Print our input errors as one line under ns-train (set MVSA_DEBUG=1 for the traceback).
+
+    ns-train lets exceptions from the datamanager and the model reach the interpreter, which would
+    print nerfstudio's whole call stack above the one line that matters."""
+    import os
+    import sys
+
+    previous = sys.excepthook
+    if getattr(previous, "_mvsa_one_line", False) or os.environ.get("MVSA_DEBUG"):
+        return
+
+    def hook(kind, error, trace):
+        from mvsa_splat.captures import CaptureError
+
+        if isinstance(error, (CaptureError, *USER_ERRORS)):
+            print(f"mvsa-splatfacto: {error}  (MVSA_DEBUG=1 shows the traceback)", file=sys.stderr)
+        else:
+            previous(kind, error, trace)
+
+    hook._mvsa_one_line = True  # type: ignore[attr-defined]
+    sys.excepthook = hook
 
 
 def cameras_distorted(cameras) -> bool:
@@ -174,6 +209,19 @@ class MVSADataset(InputDataset):
         super().__init__(dataparser_outputs, scale_factor)
         self.maps = None if maps_dir is None else MapsFolder(maps_dir)
         self.depth_scale = float(depth_scale)
+        self.map_sizes: Dict[str, Tuple[int, int]] = {}
+        """stem -> (H, W) of the capture's image, the size precompute writes the maps at."""
+
+    def map_size(self, idx: int) -> Tuple[int, int]:
+        """(H, W) the maps of image idx must have: the capture's image size (before the dataset's
+        downscale; the maps are resized to the loaded image in get_metadata)."""
+        stem = self._stem(idx)
+        if stem in self.map_sizes:
+            return self.map_sizes[stem]
+        from PIL import Image
+
+        with Image.open(self.image_filenames[idx]) as image:
+            return image.size[1], image.size[0]
 
     def _stem(self, idx: int) -> str:
         """The key of image idx in the maps folder."""
@@ -185,14 +233,9 @@ class MVSADataset(InputDataset):
         stem = self._stem(idx)
         if self.maps is None or not self.maps.has("depth", stem):
             return None
-        depth = np.nan_to_num(self.maps.load_depth(stem), nan=0.0, posinf=0.0, neginf=0.0)  # [H, W]
-        height, width = depth.shape
-        normal = self.maps.load_normal(stem, (height, width))  # [H, W, 3] or None
-        if normal is None:
-            normal = np.zeros((height, width, 3), np.float32)
-        confidence = self.maps.load_confidence(stem, (height, width))  # [H, W] or None
-        if confidence is None:
-            confidence = np.ones((height, width), np.float32)
+        # every map checked against the image's own size (the capture's, before any downscale)
+        depth, normal, confidence = self.maps.load_frame(stem, self.map_size(idx))  # [H, W], [H, W, 3], [H, W]
+        depth = np.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0)
         depth_t = torch.from_numpy(np.ascontiguousarray(depth))[..., None] * self.depth_scale  # [H, W, 1]
         depth_t = torch.where(depth_t > 0, depth_t, torch.zeros_like(depth_t))
         normal_t = torch.from_numpy(np.nan_to_num(normal.astype(np.float32)))  # [H, W, 3]
@@ -247,6 +290,11 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
     def __init__(self, config: MVSADatamanagerConfig, device: Union[torch.device, str] = "cpu",
                  test_mode: Literal["test", "val", "inference"] = "val", world_size: int = 1, local_rank: int = 0,
                  **kwargs):
+        install_one_line_errors()
+        # the checks precompute makes (rigid finite poses, camera model, unique images that decode at
+        # their stated size), before nerfstudio's dataparser, whose errors name no file
+        data = Path(config.data if config.data is not None else config.dataparser.data)  # as nerfstudio resolves it
+        self.capture = validate_capture(data, decode_images=test_mode == "val")
         super().__init__(config, device=device, test_mode=test_mode, world_size=world_size, local_rank=local_rank,
                          **kwargs)
         # only training ("val", nerfstudio's Trainer) starts from seeds; "test" (ns-eval, ns-render,
@@ -304,21 +352,30 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
     @cached_property
     def depth_scale(self) -> float:
         """Capture units -> nerfstudio units: the scale nerfstudio's dataparser applied to the poses."""
-        from mvsa_splat.captures import load_capture
+        return dataparser_map(self.capture, self.train_dataparser_outputs)[1]
 
-        capture = load_capture(Path(self.config.dataparser.data), check_images=False)
-        return dataparser_map(capture, self.train_dataparser_outputs)[1]
+    @cached_property
+    def maps_check(self) -> Optional[MapsCheck]:
+        """Whether the maps folder belongs to the capture (captures.validate.check_maps over the
+        training views); None without a maps folder."""
+        if not self.maps.root.is_dir():
+            return None
+        stems = [Path(name).stem for name in self.train_dataparser_outputs.image_filenames]
+        return check_maps(self.maps, self.capture, Path(self.config.dataparser.data), stems)
 
     def _make_dataset(self, outputs: DataparserOutputs) -> MVSADataset:
-        """A dataset that attaches the maps where they exist (not to distorted cameras: nerfstudio
-        undistorts and crops their images, so the maps would no longer line up)."""
-        attach = self.maps.root.is_dir() and not cameras_distorted(outputs.cameras)
-        return MVSADataset(
+        """A dataset that attaches the maps when they belong to the capture (not to distorted
+        cameras: nerfstudio undistorts and crops their images, so the maps would no longer line up)."""
+        check = self.maps_check
+        attach = check is not None and check.ok and not cameras_distorted(outputs.cameras)
+        dataset = MVSADataset(
             dataparser_outputs=outputs,
             scale_factor=self.config.camera_res_scale_factor,
             maps_dir=self.maps.root if attach else None,
             depth_scale=self.depth_scale if attach else 1.0,  # no maps: no capture to read
         )
+        dataset.map_sizes = {frame.stem: (frame.height, frame.width) for frame in self.capture.frames}
+        return dataset
 
     def create_train_dataset(self) -> MVSADataset:
         """The training dataset, its metadata saying which views have maps (MAPS_COVERAGE_KEY): the
@@ -332,6 +389,7 @@ class MVSADatamanager(FullImageDatamanager[MVSADataset]):
             views=len(stems),
             missing=tuple(folder.path("depth", stem) for stem in stems if not folder.has("depth", stem)),
             distorted=cameras_distorted(self.train_dataparser_outputs.cameras),
+            check=self.maps_check,
         )
         return dataset
 
@@ -377,6 +435,7 @@ def write_maps_from_ground_truth(
     if truth is None or truth.depth_dir is None:
         raise FileNotFoundError(f"{root}/ground_truth.json not found; only synthetic captures (`mvsa_splat synth`) have ground truth")
     maps = MapsFolder(Path(output)) if output is not None else MapsFolder.of_capture(root)
+    capture = validate_capture(root, decode_images=False)
     rng = np.random.default_rng(seed)
     stems = sorted(p.stem for p in truth.depth_dir.glob("*.npy"))
     sigma = float(relative_noise) / np.sqrt(2.0)
@@ -403,12 +462,14 @@ def write_maps_from_ground_truth(
         maps.save_normal(stem, noisy_normals, np.float32)
         maps.save_confidence(stem, confidence)
     index = {
+        "format": "mvsa_index/1",
+        "settings": {"model_kind": "ground_truth", "capture": fingerprint_of(capture)},
         "model": "ground_truth",
         "relative_noise": relative_noise,
         "normal_noise_deg": normal_noise_deg,
         "outlier_fraction": outlier_fraction,
         "seed": seed,
-        "frames": stems,
+        "frames": {stem: {"status": "done", "image_hw": list(truth.load_depth(stem).shape)} for stem in stems},
         "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
         "normal_frame": "OpenCV camera frame, unit, facing the camera (n . p <= 0), 0 = invalid",
     }

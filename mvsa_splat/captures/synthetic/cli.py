@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Optional
@@ -47,14 +48,28 @@ class SynthConfig:
 
 def main(argv: list[str] | None = None, prog: str = "mvsa_splat synth") -> None:
     config = tyro.cli(SynthConfig, args=argv, prog=prog)
+    from mvsa_splat.captures import CaptureError
+
     from .synth import synthesize_capture
 
-    result = synthesize_capture(
+    try:
+        result = _synthesize(synthesize_capture, config)
+    except (CaptureError, ValueError, OSError) as err:  # bad options, an existing OUT, an unwritable folder
+        print(f"{prog}: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    _report(result, config)
+
+
+def _synthesize(synthesize_capture, config: SynthConfig):
+    return synthesize_capture(
         config.out, scene=config.scene, views=config.views, width=config.width, height=config.height,
         trajectory=config.trajectory, scale=config.scale, pose_noise=config.pose_noise, seed=config.seed,
         points=config.points, hfov_deg=config.hfov_deg, colmap=config.colmap, overwrite=config.overwrite,
         texture=config.texture,
     )
+
+
+def _report(result, config: SynthConfig) -> None:
     lo, hi = result.depth_range
     print(
         f"wrote {len(result.capture)} views {config.width}x{config.height} of '{config.scene}' "
