@@ -118,7 +118,7 @@ def dataclass_from_mapping(cls: type, data: dict[str, Any], where: str) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------
-# Configuration (values: configs/mvsa_hero.yaml, configs/mvsa_dot.yaml)
+# Configuration (values: configs/mvsa_hero.yaml, configs/mvsa_dot.yaml, configs/mvsa_tiny.yaml)
 # ---------------------------------------------------------------------------------------------
 
 
@@ -142,8 +142,8 @@ class VitConfig:
 
 @dataclass
 class MVSAConfig:
-    kind: Literal["hero", "dot"]
-    """Model name."""
+    kind: Literal["hero", "dot", "tiny"]
+    """Model name ("tiny": the hero code paths with a small ViT, for CPU training and tests)."""
     cost_volume: Literal["view_agnostic_mlp", "dot"]
     """Cost volume: "view_agnostic_mlp" (hero: per-source metadata MLP, softmax over sources) or
     "dot" (mean over sources of the masked feature dot product)."""
@@ -189,10 +189,14 @@ class MVSAConfig:
         return dataclass_from_mapping(cls, data, where)
 
 
+KINDS = ("hero", "dot", "tiny")
+"""Architectures with a ``configs/mvsa_<kind>.yaml``."""
+
+
 def load_config(kind: str = "hero") -> MVSAConfig:
-    """The architecture of ``configs/mvsa_<kind>.yaml`` (kind "hero" or "dot")."""
-    if kind not in ("hero", "dot"):
-        raise ValueError(f"unknown MVSA kind {kind!r}: use 'hero' or 'dot'")
+    """The architecture of ``configs/mvsa_<kind>.yaml`` (kind "hero", "dot" or "tiny")."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown MVSA kind {kind!r}: use 'hero', 'dot' or 'tiny'")
     data, where = read_config_file(f"mvsa_{kind}.yaml")
     return MVSAConfig.from_dict(data, where)
 
