@@ -64,6 +64,8 @@ FORMAT_VERSION = 1
 DROPPED_PREFIXES = ("compute_normals.", "mv_depth_loss.")
 # Constant pixel grids rebuilt by the model for its own resolution.
 RESOLUTION_BUFFER_SUFFIXES = ("pix_coords_13N",)
+# Kinds of our own files that detect_kind cannot tell from the keys: cost volume -> variants.
+_VARIANTS = {"hero": ("tiny",)}
 # Top-level module prefixes every MVSAnywhere state dict has.
 REQUIRED_PREFIXES = ("matching_model.", "encoder.", "cost_volume_net.", "depth_decoder.")
 
@@ -287,6 +289,8 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], C
         if isinstance(h, int) and isinstance(w, int):
             resolution = (h, w)
     kind = detect_kind(state_dict)
+    if fmt == "mvsa-splat" and obj.get("kind") in _VARIANTS.get(kind, ()):
+        kind = obj["kind"]  # an architecture variant of that cost volume (configs/mvsa_tiny.yaml)
     if fmt == "mvsa-splat" and obj.get("kind") not in (None, kind):
         raise CheckpointError(
             f"{path} says kind={obj.get('kind')!r} but its weights are a {kind!r} model"

@@ -17,6 +17,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "precompute": ("mvsa_splat.precompute.run", "Run MVSA for every training view of a capture: depth, normal, confidence."),
     "mesh": ("mvsa_splat.meshing.extract", "Extract a mesh from a trained Splatfacto model or from precomputed depths."),
     "compare": ("mvsa_splat.meshing.compare", "Compare meshes with a reference mesh: accuracy, completion, F-score, report."),
+    "train-mvsa": ("mvsa_splat.train_mvsa", "Train or fine-tune MVSAnywhere on captures with ground-truth depth (torchrun for many GPUs)."),
     "demo": ("mvsa_splat.demo", "The main job end to end on a built-in synthetic capture."),
 }
 
