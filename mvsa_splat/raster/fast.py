@@ -1,0 +1,142 @@
+"""The CPU tile rasteriser with its compositing in numba kernels (`fused.py`): `rasterization`
+has the signature, the rules and the returns of `tiles.rasterization` (which stays the portable
+pure-PyTorch path: MPS, or machines where numba is missing or fails to compile).
+
+Projection, SH colours and the culling stay the autograd code of `project.py`; only the
+compositing (binning, forward and its hand-written backward) runs compiled. `available()` says
+whether the compiled path works here (it compiles and renders a tiny scene once per process).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import threading
+from dataclasses import dataclass
+from typing import Dict, Optional, Tuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mvsa_splat.raster import tiles
+
+_LOG = logging.getLogger(__name__)
+# numba's default (workqueue) threading layer must not be entered by two threads at once (a
+# viewer thread can render while training does); kernels run one at a time.
+_KERNEL_LOCK = threading.Lock()
+
+
+@dataclass
+class _Bins:
+    """CSR tile lists of one render and the geometry the kernels need."""
+
+    offsets: np.ndarray  # [n_tiles + 1] int64
+    ids: np.ndarray  # [I] int32 splat ids, each tile front to back
+    n_cameras: int
+    width: int
+    height: int
+    tile_size: int
+    tile_width: int
+    n_tiles_cam: int
+
+
+def _numpy(x: Tensor) -> np.ndarray:
+    return x.detach().contiguous().numpy()
+
+
+def _set_threads() -> None:
+    import numba
+
+    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+
+
+def _bin(s: tiles.Splats, n_cameras: int, width: int, height: int, tile_size: int) -> _Bins:
+    from mvsa_splat.raster import fused
+
+    tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
+    order = torch.argsort(s.depths.detach(), stable=True)  # ties: splat order, as tiles._intersections
+    offsets, ids = fused.bin_tiles(_numpy(order), _numpy(s.tile_lo), _numpy(s.tile_hi), _numpy(s.camera_ids),
+                                   tw * th, tw, n_cameras * tw * th)
+    return _Bins(offsets, ids, n_cameras, width, height, tile_size, tw, tw * th)
+
+
+class _FusedComposite(torch.autograd.Function):
+    """Front-to-back compositing by `fused.composite_forward`, backward by `fused.composite_backward`."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, opacities, features, bins: _Bins, abs_sink: Optional[Tensor]):
+        from mvsa_splat.raster import fused
+
+        C, H, W, D = bins.n_cameras, bins.height, bins.width, features.shape[-1]
+        arrays = [_numpy(x) for x in (means2d, conics, opacities, features)]
+        colour = np.zeros((C, H, W, D), dtype=arrays[3].dtype)
+        trans = np.ones((C, H, W))  # float64: the backward divides it back
+        last = np.zeros((C, H, W), np.int32)
+        with _KERNEL_LOCK:
+            _set_threads()
+            fused.composite_forward(bins.offsets, bins.ids, *arrays, W, H, bins.tile_size, bins.tile_width,
+                                    bins.n_tiles_cam, colour, trans, last)
+        ctx.bins, ctx.arrays, ctx.trans, ctx.last, ctx.abs_sink = bins, arrays, trans, last, abs_sink
+        ctx.dtype = means2d.dtype
+        return torch.from_numpy(colour), torch.from_numpy(trans).to(features.dtype)
+
+    @staticmethod
+    def backward(ctx, g_colour: Tensor, g_trans: Tensor):
+        import numba
+
+        from mvsa_splat.raster import fused
+
+        bins, arrays = ctx.bins, ctx.arrays
+        M, D = arrays[3].shape
+        with_abs = ctx.abs_sink is not None
+        with _KERNEL_LOCK:
+            _set_threads()
+            grads = np.zeros((numba.get_num_threads(), M, fused.N_GRAD + D + 2 * with_abs))
+            fused.composite_backward(
+                bins.offsets, bins.ids, *arrays, bins.width, bins.height, bins.tile_size, bins.tile_width,
+                bins.n_tiles_cam, ctx.trans, ctx.last, _numpy(g_colour).astype(np.float64, copy=False),
+                _numpy(g_trans).astype(np.float64, copy=False), grads, with_abs,
+            )
+        total = torch.from_numpy(grads.sum(0) if grads.shape[0] > 1 else grads[0])  # [M, F] float64
+        if with_abs:
+            ctx.abs_sink[:M] += total[:, fused.N_GRAD + D :].to(ctx.abs_sink.dtype)
+        out = lambda lo, hi: total[:, lo:hi].to(ctx.dtype)  # noqa: E731
+        return out(0, 2), out(2, 5), out(5, 6)[:, 0], out(6, 6 + D), None, None
+
+
+def _composite_fused(
+    s: tiles.Splats, n_cameras: int, width: int, height: int, tile_size: int, abs_sink: Optional[Tensor] = None,
+) -> Tuple[Tensor, Tensor]:
+    """Compiled compositor -> (colours [C, H, W, D], alphas [C, H, W, 1]), background not applied."""
+    bins = _bin(s, n_cameras, width, height, tile_size)
+    colour, trans = _FusedComposite.apply(s.means2d, s.conics, s.opacities, s.features, bins, abs_sink)
+    return colour, 1.0 - trans[..., None]
+
+
+def rasterization(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor,
+                  viewmats: Tensor, Ks: Tensor, width: int, height: int, **kwargs) -> Tuple[Tensor, Tensor, Dict]:
+    """`tiles.rasterization` with compiled compositing (CPU tensors only): same keyword arguments,
+    same returns (render_colors [C, H, W, X], render_alphas [C, H, W, 1], meta)."""
+    if means.device.type != "cpu":
+        raise tiles.RasterizationError(f"the compiled rasteriser runs on the CPU; got tensors on {means.device}")
+    return tiles._render(_composite_fused, means, quats, scales, opacities, colors, viewmats, Ks,
+                         width, height, **kwargs)
+
+
+@functools.lru_cache(maxsize=None)
+def available() -> bool:
+    """True when numba imports and the kernels compile and render one Gaussian like the PyTorch path."""
+    try:
+        import numba  # noqa: F401
+
+        one = lambda *shape: torch.ones(*shape)  # noqa: E731
+        K = torch.tensor([[[10.0, 0, 4], [0, 10.0, 4], [0, 0, 1]]])
+        args = (torch.tensor([[0.0, 0.0, 2.0]]), one(1, 4), one(1, 3) * 0.1, one(1) * 0.5, one(1, 3),
+                torch.eye(4)[None], K, 8, 8)
+        ours, theirs = rasterization(*args)[1], tiles.rasterization(*args)[1]
+        return bool(ours.max() > 0) and bool((ours - theirs).abs().max() < 1e-5)
+    except Exception as error:  # no numba, no LLVM for this CPU, a failed compile: the PyTorch path
+        _LOG.warning("the compiled CPU rasteriser is unavailable (%s); using the pure-PyTorch one", error)
+        return False
