@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "mesh": ("mvsa_splat.meshing.extract", "Extract a mesh from a trained Splatfacto model or from precomputed depths."),
     "compare": ("mvsa_splat.meshing.compare", "Compare meshes with a reference mesh: accuracy, completion, F-score, report."),
     "train-mvsa": ("mvsa_splat.train_mvsa", "Train or fine-tune MVSAnywhere on captures with ground-truth depth (torchrun for many GPUs)."),
+    "eval-depth": ("mvsa_splat.depth_eval", "Compare precomputed depth maps with ground-truth depth: abs-rel, tau, per confidence."),
     "demo": ("mvsa_splat.demo", "The main job end to end on a built-in synthetic capture."),
 }
 

@@ -40,7 +40,7 @@ def missing_checkpoint_message(path: Path | None) -> str:
         f"    {OFFICIAL_WEIGHTS[0]}  (hero, recommended)\n"
         f"    {OFFICIAL_WEIGHTS[1]}  (dot, faster)\n"
         f"  then pass them with --checkpoint PATH or set {CHECKPOINT_ENV}=PATH.\n"
-        "  For a weights-free run use --model planesweep (classical plane sweep, lower quality)."
+        "  For a weights-free run use --model classical (plane sweep + planar completion) or --model planesweep."
     )
 
 
@@ -242,6 +242,11 @@ def build_estimator(model_name: str, checkpoint: Path | None, resolution_hw, dev
         # match on the chosen model resolution itself (the sweep's own default would shrink it)
         model = PlaneSweep(PlaneSweepConfig(max_working_pixels=int(resolution_hw[0] * resolution_hw[1])))
         kind, info = "planesweep", None
+    elif model_name == "classical":
+        from mvsa.classical import Classical
+
+        model = Classical()  # its own sweep and completion grids (at most 320x240 each), planes at the model size
+        kind, info = "classical", None
     else:
         from mvsa.checkpoint import load_model
 

@@ -44,7 +44,7 @@ from mvsa_splat.precompute.preflight import check_device, check_option_ranges, c
 
 PIPELINE_VERSION = "mvsa-precompute/1"
 SIZE_MULTIPLE = 32
-DEFAULT_RESOLUTION = {"mvsa": "640x480", "planesweep": "320x240"}
+DEFAULT_RESOLUTION = {"mvsa": "640x480", "planesweep": "320x240", "classical": "320x240"}
 ASPECT_RULE = ("H a multiple of 32, W the multiple of 32 nearest to H x capture aspect, the largest such "
                "size within the pixel budget")
 
@@ -69,8 +69,9 @@ class PrecomputeConfig:
     """Capture folder (nerfstudio transforms.json or COLMAP sparse model) or a transforms.json."""
     checkpoint: Optional[Path] = None
     """MVSAnywhere checkpoint (official mvsanywhere_hero.ckpt / mvsanywhere_dot.ckpt); default: $MVSA_CHECKPOINT."""
-    model: Literal["mvsa", "planesweep"] = "mvsa"
-    """mvsa: the network from --checkpoint; planesweep: the weights-free classical plane sweep."""
+    model: Literal["mvsa", "planesweep", "classical"] = "mvsa"
+    """mvsa: the network from --checkpoint; planesweep: the weights-free classical plane sweep; classical: the
+    plane sweep completed with planar priors over weakly textured faces (mvsa.classical, weights-free)."""
     output: Optional[Path] = None
     """Output folder; default CAPTURE/mvsa."""
     resolution: Optional[str] = None
@@ -298,14 +299,14 @@ def _run_phases(ctx: "RunContext", selected: list[int], started: float) -> Preco
 def budget_text(config: PrecomputeConfig) -> str:
     if config.resolution:
         return config.resolution
-    return DEFAULT_RESOLUTION["planesweep" if config.model == "planesweep" else "mvsa"]
+    return DEFAULT_RESOLUTION.get(config.model, DEFAULT_RESOLUTION["mvsa"])
 
 
 def budget_pixels(config: PrecomputeConfig, frame) -> int | None:
     """--max-pixels; the plane sweep's default budget is also capped at the capture's own size."""
-    if config.max_pixels or config.resolution or config.model != "planesweep":
+    if config.max_pixels or config.resolution or config.model not in ("planesweep", "classical"):
         return config.max_pixels
-    width, height = parse_wh(DEFAULT_RESOLUTION["planesweep"])
+    width, height = parse_wh(DEFAULT_RESOLUTION[config.model])
     return min(width * height, frame.width * frame.height)
 
 

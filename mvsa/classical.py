@@ -1,0 +1,329 @@
+"""Weights-free dense depth that also covers weakly textured surfaces, with the ``MVSA.predict`` interface.
+
+``Classical.predict`` takes exactly what ``MVSA.predict`` and ``PlaneSweep.predict`` take and returns
+an :class:`~mvsa.prediction.MVSAPrediction`. A plane sweep alone only finds depth where there is
+texture (edges of painted walls, CAD-like objects); this estimator fills the faces between the
+edges with planar priors, in the spirit of ACMP's planar priors from confident points:
+
+1. **sweep**: :class:`mvsa.planesweep.PlaneSweep` (pose-heuristic range, cascade); its aggregated
+   NCC says where its depth is *confident* (``confident_score``);
+2. **segments**: the reference image is cut into 4-connected regions of near-constant colour
+   (:mod:`mvsa.classical_segments`): on a weakly textured face, the face;
+3. **planar prior**: per segment, RANSAC + least-squares planes of the confident depths in inverse
+   depth (:mod:`mvsa.classical_planes`; up to ``planes_per_segment`` planes, each pixel taking the
+   plane of the geodesically nearest inlier of its segment). A planted wrong confident point is an
+   outlier of its face's plane and does not spread;
+4. **re-scoring** (:mod:`mvsa.classical_select`): each pixel chooses among its segment's planes,
+   its neighbours' planes and the sweep's depth by a multi-view photometric cost aggregated over the
+   whole segment and over a window; ties (uniform faces) go to the planes, clearly better matches
+   (textured, non-planar detail) to the sweep.
+
+Confidence is not decided here: ``mvsa_splat precompute`` computes it from the multi-view geometric
+consistency of the maps of all views (``mvsa_splat.precompute.confidence``), so a completed pixel is
+confident only where the other views' own (independently completed) depths agree with it.
+
+Conventions as ``mvsa/``: OpenCV cameras, ``world_T_cam``, K at the image's resolution with pixel
+centres at +0.5, z-depth in the units of the poses. Everything after the sweep runs on the device
+of the inputs in plain PyTorch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from mvsa.camera import camera_rays, resize_intrinsics
+from mvsa.classical_planes import fit_planes, plane_inverse_depth
+from mvsa.classical_select import candidate_table, colour_cost, select_depth
+from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
+from mvsa.inputs import images_channels_first
+from mvsa.planesweep import PlaneSweep, PlaneSweepConfig, PlaneSweepInputError
+from mvsa.prediction import MVSAPrediction
+
+__all__ = ["ClassicalConfig", "Classical", "complete_depth", "CompletionInputs"]
+
+
+@dataclass
+class ClassicalConfig:
+    """Settings of the weights-free estimator (sweep, segments, planar prior, re-scoring)."""
+
+    sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(max_working_pixels=320 * 240))
+    """The plane sweep that gives the confident depths (default: matching on a 320x240 grid)."""
+    max_completion_pixels: int = 320 * 240
+    """Segments, planes and re-scoring run on a grid of at most this many pixels (aspect kept); the
+    planes are then evaluated at the input resolution."""
+    confident_score: float = 0.5
+    """Sweep pixels whose aggregated NCC reaches this seed the planes."""
+    edge_threshold: float = 0.012
+    """Neighbouring pixels whose colour (any channel, in [0, 1]) differs by this much are in different segments."""
+    edge_blur: float = 1.0
+    """Gaussian sigma (completion pixels) applied before comparing colours (faint texture, noise)."""
+    seed_band: int = 2
+    """Only confident pixels within this many completion pixels of an image edge seed the planes: further
+    inside a weak face the sweep's window only sees the edge and copies its depth (foreground fattening)."""
+    min_segment_fraction: float = 0.0004
+    """Segments smaller than this fraction of the completion grid get no plane (they keep the sweep)."""
+    plane_threshold: float = 0.01
+    """Relative inverse-depth residual of a plane inlier."""
+    planes_per_segment: int = 3
+    """Planes fitted per segment, one after the other on the remaining points."""
+    min_plane_points: int = 12
+    """A plane needs at least this many inliers ..."""
+    min_plane_fraction: float = 0.15
+    """... and, after the first plane of a segment, this fraction of the segment's confident points."""
+    hypotheses: int = 96
+    """RANSAC hypotheses per segment and plane."""
+    neighbour_planes: int = 6
+    """Each segment also tries the first plane of up to this many adjacent segments."""
+    cost_truncation: float = 0.08
+    """Photometric cost: max-channel colour difference to a source, truncated here (in [0, 1] units)."""
+    cost_top_k: int = 3
+    """... averaged over the sources with the lowest cost (occluded sources are ignored)."""
+    cost_window: int = 9
+    """Window (completion pixels, odd) of the local part of the cost; the segment mean is the other part."""
+    sweep_penalty: float = 0.004
+    """Added to the sweep's cost: where planes and sweep match equally well (uniform faces) the plane wins."""
+    seed: int = 0
+    """Seed of the RANSAC samples (the result is deterministic for a seed)."""
+
+
+@dataclass
+class CompletionInputs:
+    """One reference view on the completion grid (what ``complete_depth`` needs)."""
+
+    image: torch.Tensor  # [3, h, w] float in [0, 1]
+    src_images: torch.Tensor  # [M, 3, h, w]
+    K: torch.Tensor  # [3, 3] at (h, w), +0.5 pixel centres
+    src_K: torch.Tensor  # [M, 3, 3]
+    world_T_cam: torch.Tensor  # [4, 4]
+    src_world_T_cam: torch.Tensor  # [M, 4, 4]
+    sweep_depth: torch.Tensor  # [h, w] > 0
+    sweep_score: torch.Tensor  # [h, w] aggregated NCC in [-1, 1]
+    depth_range: tuple[float, float]
+
+
+def _working_size(height: int, width: int, max_pixels: int) -> tuple[int, int]:
+    if height * width <= max_pixels:
+        return height, width
+    factor = math.sqrt(max_pixels / (height * width))
+    return max(8, int(round(height * factor))), max(8, int(round(width * factor)))
+
+
+def _resize(x: torch.Tensor, size: tuple[int, int], mode: str = "bilinear") -> torch.Tensor:
+    """[N, C, H, W] -> [N, C, h, w] (antialiased bilinear when shrinking, or nearest)."""
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    if mode == "nearest":
+        return F.interpolate(x, size=size, mode="nearest")
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
+
+
+def segment_image(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
+    """[3, h, w] -> segment id per pixel [h, w] long, -1 for segments below the size limit."""
+    right, down = neighbour_links(image, config.edge_threshold, config.edge_blur)
+    components = connected_components(right, down)
+    min_pixels = max(4, int(config.min_segment_fraction * image.shape[-1] * image.shape[-2]))
+    segments, _ = relabel_small(components, min_pixels)
+    return segments
+
+
+def near_edge(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
+    """[h, w] bool: within ``seed_band`` pixels of a colour step of at least ``edge_threshold``."""
+    right, down = neighbour_links(image, config.edge_threshold, 0.0)
+    h, w = image.shape[-2:]
+    edge = torch.zeros(h, w, dtype=torch.bool, device=image.device)
+    edge[:, 1:] |= ~right
+    edge[:, :-1] |= ~right
+    edge[1:] |= ~down
+    edge[:-1] |= ~down
+    size = 2 * config.seed_band + 1
+    return F.max_pool2d(edge[None, None].float(), size, stride=1, padding=config.seed_band)[0, 0] > 0
+
+
+def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor, confident: torch.Tensor,
+                 config: ClassicalConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Planes of the confident depths per segment: theta [P, 3] float64 and support [P] (P = rounds x segments,
+    id = round * S + segment) and the plane id of every pixel from its geodesically nearest inlier ([h, w], -1 = none).
+
+    ``rays`` [h, w, 3] (z = 1), ``segments`` [h, w] (-1 = none), ``depth`` [h, w], ``confident`` [h, w].
+    """
+    device = depth.device
+    num_segments = int(segments.max()) + 1 if segments.numel() and int(segments.max()) >= 0 else 0
+    seeds = torch.full(segments.shape, -1, dtype=torch.long, device=device)
+    if num_segments == 0:
+        return torch.zeros(0, 3, dtype=torch.float64, device=device), torch.zeros(0, dtype=torch.long, device=device), seeds
+    points = confident & (segments >= 0) & (depth > 0) & torch.isfinite(depth)
+    index = points.flatten().nonzero().squeeze(1)  # [N] pixel index of each point
+    group = segments.flatten()[index]
+    x, y = rays[..., 0].flatten()[index], rays[..., 1].flatten()[index]
+    rho = 1.0 / depth.flatten()[index].double()
+    per_segment = torch.bincount(group, minlength=num_segments)
+    generator = torch.Generator().manual_seed(config.seed)
+    thetas, supports, remaining = [], [], torch.ones_like(group, dtype=torch.bool)
+    for round_index in range(config.planes_per_segment):
+        if not bool(remaining.any()):
+            break
+        sub = remaining.nonzero().squeeze(1)
+        fit = fit_planes(group[sub], x[sub], y[sub], rho[sub], num_segments, config.plane_threshold,
+                         config.hypotheses, config.min_plane_points, generator=generator)
+        support = fit.support
+        if round_index > 0:  # later planes must explain a real share of their segment
+            support = torch.where(support >= config.min_plane_fraction * per_segment, support,
+                                  torch.zeros_like(support))
+        accepted = fit.inlier & (support[group[sub]] > 0)
+        plane_id = round_index * num_segments + group[sub]
+        seeds.view(-1)[index[sub[accepted]]] = plane_id[accepted]
+        remaining[sub[accepted]] = False
+        thetas.append(fit.theta)
+        supports.append(support)
+    for _ in range(len(thetas), config.planes_per_segment):  # every round has its S slots
+        thetas.append(torch.zeros_like(thetas[0]))
+        supports.append(torch.zeros_like(supports[0]))
+    planes = propagate_labels(seeds, segments)
+    return torch.cat(thetas), torch.cat(supports), torch.where(segments >= 0, planes, torch.full_like(planes, -1))
+
+
+def _plane_depth(theta: torch.Tensor, planes: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+    """Depth of each pixel on its plane ([h, w] float64, 0 where no plane or behind the camera)."""
+    safe = planes.clamp_min(0)
+    rho = plane_inverse_depth(theta[safe], rays[..., 0].double(), rays[..., 1].double())
+    valid = (planes >= 0) & (rho > 0)
+    return torch.where(valid, 1.0 / torch.where(valid, rho, torch.ones_like(rho)), torch.zeros_like(rho))
+
+
+def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[str, torch.Tensor]:
+    """Planar completion + hypothesis selection of one view on the completion grid (steps 2-4 of the module
+    docstring).
+
+    Returns ``depth`` [h, w] (float32), ``from_prior`` [h, w] bool, ``cost`` [h, w] (photometric cost of
+    the chosen depth), ``segments`` [h, w], ``planes`` [h, w] (plane id, -1 = the sweep's depth) and
+    ``theta`` [P, 3].
+    """
+    h, w = inputs.sweep_depth.shape
+    rays = camera_rays(inputs.K.double(), h, w)  # [h, w, 3], z = 1
+    segments = segment_image(inputs.image, config)
+    band = near_edge(inputs.image, config)
+    confident = (inputs.sweep_score >= config.confident_score) & band
+    theta, support, propagated = planar_prior(rays, segments, inputs.sweep_depth, confident, config)
+    lo, hi = inputs.depth_range
+
+    def plane_depth(planes: torch.Tensor) -> torch.Tensor:
+        depth = _plane_depth(theta, planes, rays)
+        return torch.where((depth > 0.5 * lo) & (depth < 2.0 * hi), depth, torch.zeros_like(depth))
+
+    slots = [propagated]  # plane id maps [h, w]; the sweep comes last
+    if theta.shape[0]:
+        table = candidate_table(support > 0, segments, config.planes_per_segment, config.neighbour_planes)
+        per_pixel = table[segments.clamp_min(0)]  # [h, w, C]
+        per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))
+        slots += list(per_pixel.permute(2, 0, 1))
+    sweep = inputs.sweep_depth.double()
+    depths = [plane_depth(planes) for planes in slots] + [sweep]
+    costs = torch.stack([
+        colour_cost(inputs.image, inputs.src_images, inputs.K, inputs.src_K, inputs.world_T_cam,
+                    inputs.src_world_T_cam, depth, config.cost_truncation, config.cost_top_k)
+        for depth in depths
+    ])  # [K, h, w]
+    choice = select_depth(costs, segments, band, config.cost_window, len(depths) - 1, config.sweep_penalty,
+                          config.cost_truncation)
+    depth = torch.stack(depths).gather(0, choice[None])[0]
+    planes = torch.stack(slots + [torch.full_like(propagated, -1)]).gather(0, choice[None])[0]
+    from_prior = planes >= 0
+    return {
+        "depth": depth.float(), "from_prior": from_prior, "cost": costs.gather(0, choice[None])[0].float(),
+        "segments": segments, "planes": planes, "theta": theta,
+    }
+
+
+def _batched(x, shape: tuple[int, ...], name: str, device) -> torch.Tensor:
+    x = torch.as_tensor(x)
+    if not torch.is_floating_point(x):
+        x = x.double()
+    while x.dim() < len(shape):
+        x = x.unsqueeze(0)
+    if x.shape[-2:] == (4, 4) and shape[-1] == 3:
+        x = x[..., :3, :3]
+    try:
+        x = x.expand(*shape)
+    except RuntimeError:
+        raise PlaneSweepInputError(f"{name} must broadcast to {list(shape)}, got {list(x.shape)}") from None
+    return x.to(device=device, dtype=torch.float64)
+
+
+class Classical:
+    """Plane sweep + planar completion of weak texture, with the ``MVSA.predict`` signature (no weights)."""
+
+    def __init__(self, config: ClassicalConfig | None = None):
+        self.config = config or ClassicalConfig()
+        if self.config.cost_window % 2 != 1:
+            raise PlaneSweepInputError(f"cost_window must be odd, got {self.config.cost_window}")
+        self.sweep = PlaneSweep(self.config.sweep)
+
+    @torch.no_grad()
+    def predict(
+        self,
+        ref_image: torch.Tensor,
+        src_images: torch.Tensor,
+        K: torch.Tensor,
+        ref_world_T_cam: torch.Tensor,
+        src_world_T_cam: torch.Tensor,
+        depth_range: tuple | None = None,
+        num_refinements: int = 1,
+        src_K: torch.Tensor | None = None,
+    ) -> MVSAPrediction:
+        """Depth of each reference image from its source views (arguments as ``PlaneSweep.predict``).
+
+        Returns an MVSAPrediction with ``depth`` [B, H, W] on the input's device ([H, W] for
+        unbatched inputs), ``sky = None``, the sweep's ``depth_ranges`` and ``outputs``: the sweep's
+        passes followed by one entry with ``depth_bhw``, ``cost_bhw`` (photometric cost of the chosen
+        depth), ``from_prior_bhw`` (the depth comes from a plane) and ``segments_bhw`` on the
+        completion grid.
+        """
+        cfg = self.config
+        swept = self.sweep.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam,
+                                   depth_range=depth_range, num_refinements=num_refinements, src_K=src_K)
+        refs, srcs, unbatched = images_channels_first(ref_image, src_images, PlaneSweepInputError)
+        device = refs.device
+        batch, num_src, _, H, W = srcs.shape
+        to_float = (lambda t: t.float() / 255.0) if refs.dtype == torch.uint8 else (lambda t: t.float())
+        refs, srcs = to_float(refs), to_float(srcs)
+        K = _batched(K, (batch, 3, 3), "K", device)
+        src_K = K[:, None].expand(batch, num_src, 3, 3) if src_K is None else _batched(
+            src_K, (batch, num_src, 3, 3), "src_K", device)
+        ref_pose = _batched(ref_world_T_cam, (batch, 4, 4), "ref_world_T_cam", device)
+        src_pose = _batched(src_world_T_cam, (batch, num_src, 4, 4), "src_world_T_cam", device)
+
+        h, w = _working_size(H, W, cfg.max_completion_pixels)
+        last = swept.outputs[-1]
+        sweep_depth = torch.exp(_resize(torch.log(last["depth_bhw"]).unsqueeze(1).to(device), (h, w)))[:, 0]
+        sweep_score = _resize(last["score_bhw"].unsqueeze(1).float().to(device), (h, w))[:, 0]
+        refs_c = _resize(refs, (h, w))
+        srcs_c = _resize(srcs.flatten(0, 1), (h, w)).view(batch, num_src, 3, h, w)
+        K_c, src_K_c = resize_intrinsics(K, (H, W), (h, w)), resize_intrinsics(src_K, (H, W), (h, w))
+        full_sweep = swept.depth.to(device)
+        full_sweep = full_sweep[None] if unbatched else full_sweep
+        rays_full = camera_rays(K, H, W)  # [B, H, W, 3]
+
+        depth_out, grids = [], {"depth_bhw": [], "cost_bhw": [], "from_prior_bhw": [], "segments_bhw": []}
+        for b in range(batch):
+            lo, hi = (float(v.reshape(-1)[b if v.numel() > 1 else 0]) for v in swept.depth_ranges[0])
+            inputs = CompletionInputs(refs_c[b], srcs_c[b], K_c[b], src_K_c[b], ref_pose[b], src_pose[b],
+                                      sweep_depth[b], sweep_score[b], (lo, hi))
+            done = complete_depth(inputs, cfg)
+            for key, name in (("depth", "depth_bhw"), ("cost", "cost_bhw"), ("from_prior", "from_prior_bhw"),
+                              ("segments", "segments_bhw")):
+                grids[name].append(done[key])
+            if (h, w) == (H, W):
+                depth_out.append(done["depth"])
+                continue
+            # the planes are exact at any resolution: evaluate them at the input's pixels
+            planes = _resize(done["planes"][None, None].float(), (H, W), "nearest")[0, 0].long()
+            prior = _plane_depth(done["theta"], planes, rays_full[b])
+            depth_out.append(torch.where(prior > 0, prior, full_sweep[b].double()).float())
+        depth = torch.stack(depth_out)
+        outputs = list(swept.outputs) + [{name: torch.stack(v) for name, v in grids.items()}]
+        return MVSAPrediction(depth=depth[0] if unbatched else depth, sky=None,
+                              depth_ranges=swept.depth_ranges, outputs=outputs)

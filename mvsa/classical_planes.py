@@ -1,0 +1,106 @@
+"""Robust plane fits of confident depths, batched over image segments, for :mod:`mvsa.classical`.
+
+A 3-D plane ``n . X = d`` seen by a pinhole camera has an inverse depth that is affine in the
+normalised image coordinates ``r = K^-1 [u, v, 1]`` (z = 1 rays): ``1 / z = a x + b y + c``. So a
+plane is three numbers ``theta = (a, b, c)`` and fitting one is linear. Residuals are relative
+(``(theta . r - rho) / rho`` with ``rho = 1 / z``), so every threshold is scale-free: a capture ×37
+gives theta / 37 and the same inliers.
+
+RANSAC (``hypotheses`` random triplets per group, all groups at once) picks the plane with the most
+inliers; the inliers are then refitted by least squares (twice, re-selecting the inliers). Calling
+``fit_planes`` again on the points that are not yet inliers gives a second plane per group, etc.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["PlaneFit", "fit_planes", "plane_inverse_depth"]
+
+
+@dataclass
+class PlaneFit:
+    theta: torch.Tensor
+    """[G, 3] (a, b, c) of each group's plane: 1 / z = a x + b y + c (float64)."""
+    support: torch.Tensor
+    """[G] number of inliers (0 where a group had too few points)."""
+    inlier: torch.Tensor
+    """[N] bool, the point is an inlier of its group's plane."""
+
+
+def plane_inverse_depth(theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Inverse depth of planes ``theta`` [..., 3] at normalised coordinates x, y [...]."""
+    return theta[..., 0] * x + theta[..., 1] * y + theta[..., 2]
+
+
+def _solve(rows: torch.Tensor, weights: torch.Tensor, group: torch.Tensor, groups: int) -> torch.Tensor:
+    """Per group the least-squares theta of ``rows . theta = 1`` (rows [N, 3], weights [N]) -> [G, 3]."""
+    outer = (rows[:, :, None] * rows[:, None, :] * weights[:, None, None]).flatten(1)  # [N, 9]
+    A = torch.zeros(groups, 9, dtype=rows.dtype, device=rows.device).index_add_(0, group, outer).view(groups, 3, 3)
+    b = torch.zeros(groups, 3, dtype=rows.dtype, device=rows.device).index_add_(0, group, rows * weights[:, None])
+    # a tiny ridge keeps empty and degenerate groups solvable; their support is 0 and they are dropped
+    scale = A.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-30)
+    A = A + (1e-9 * scale)[:, None, None] * torch.eye(3, dtype=rows.dtype, device=rows.device)
+    return torch.linalg.solve(A, b.unsqueeze(-1)).squeeze(-1)
+
+
+def fit_planes(
+    group: torch.Tensor,  # [N] long, group (segment) of each point, 0..G-1
+    x: torch.Tensor,  # [N] normalised image coordinates
+    y: torch.Tensor,  # [N]
+    rho: torch.Tensor,  # [N] inverse depth, > 0
+    groups: int,
+    threshold: float = 0.01,
+    hypotheses: int = 96,
+    min_points: int = 12,
+    max_scored: int = 24000,
+    generator: torch.Generator | None = None,
+) -> PlaneFit:
+    """One RANSAC plane per group (see the module docstring); ``threshold`` is the relative residual."""
+    device = x.device
+    f64 = torch.float64
+    x, y, rho = x.to(f64), y.to(f64), rho.to(f64)
+    rows = torch.stack((x, y, torch.ones_like(x)), -1) / rho[:, None]  # [N, 3]: rows . theta = 1
+    count = torch.bincount(group, minlength=groups)  # [G]
+    order = torch.argsort(group, stable=True)
+    start = torch.cumsum(count, 0) - count  # [G] first point of each group in `order`
+
+    # hypotheses: 3 random points of the same group, [G, H, 3]
+    rand = torch.rand(groups, hypotheses, 3, generator=generator, dtype=f64, device="cpu").to(device)
+    pick = start[:, None, None] + (rand * count[:, None, None]).long().clamp_max((count - 1).clamp_min(0)[:, None, None])
+    pick = order[pick.clamp(0, max(len(order) - 1, 0))]
+    M = rows[pick]  # [G, H, 3, 3]
+    det = torch.linalg.det(M)
+    ok = det.abs() > 1e-12 * M.abs().amax((-1, -2)).pow(3).clamp_min(1e-300)
+    M = torch.where(ok[..., None, None], M, torch.eye(3, dtype=f64, device=device))
+    theta_h = torch.linalg.solve(M, torch.ones(*M.shape[:-1], dtype=f64, device=device))  # [G, H, 3]
+
+    # score on at most max_scored points (a random subset), counted per group
+    scored = torch.arange(len(x), device=device)
+    if len(x) > max_scored:
+        keep = torch.randperm(len(x), generator=generator, device="cpu")[:max_scored].to(device)
+        scored = scored[keep]
+    residual = (rows[scored, None, :] * theta_h[group[scored]]).sum(-1) - 1.0  # [n, H] relative
+    votes = (residual.abs() < threshold).to(f64)
+    support_h = torch.zeros(groups, hypotheses, dtype=f64, device=device).index_add_(0, group[scored], votes)
+    support_h = torch.where(ok, support_h, torch.full_like(support_h, -1.0))
+    best = support_h.argmax(1)  # [G]
+    theta = theta_h[torch.arange(groups, device=device), best]  # [G, 3]
+
+    # refit on the inliers, re-select, refit again
+    for _ in range(2):
+        residual = (rows * theta[group]).sum(-1) - 1.0
+        inlier = residual.abs() < threshold
+        theta = torch.where(
+            (torch.bincount(group[inlier], minlength=groups) >= 3)[:, None],
+            _solve(rows, inlier.to(f64), group, groups), theta,
+        )
+    residual = (rows * theta[group]).sum(-1) - 1.0
+    inlier = residual.abs() < threshold
+    support = torch.bincount(group[inlier], minlength=groups)
+    support = torch.where(count >= min_points, support, torch.zeros_like(support))
+    support = torch.where(support >= min_points, support, torch.zeros_like(support))
+    inlier = inlier & (support[group] > 0)
+    return PlaneFit(theta=theta, support=support, inlier=inlier)

@@ -1,0 +1,116 @@
+"""Image-edge-aware segmentation and geodesic label propagation for :mod:`mvsa.classical`.
+
+A segment is a 4-connected set of pixels whose neighbouring colours differ by less than a threshold:
+on a weakly textured or uniformly painted face that is the face, bounded by the image edges where
+the surface (normal, material, occlusion) changes. Everything runs on the tensors' device in plain
+PyTorch: connected components by min-label propagation with pointer jumping (O(log) rounds on
+convex regions, bounded by the region's geodesic diameter in the worst case).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["neighbour_links", "connected_components", "propagate_labels", "relabel_small"]
+
+
+def _blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of [C, H, W] (replicate borders); sigma <= 0 returns the image."""
+    if sigma <= 0:
+        return image
+    radius = max(1, int(round(2.5 * sigma)))
+    x = torch.arange(-radius, radius + 1, dtype=image.dtype, device=image.device)
+    kernel = torch.exp(-0.5 * (x / sigma) ** 2)
+    kernel = kernel / kernel.sum()
+    channels = image.shape[0]
+    padded = F.pad(image[None], (radius, radius, 0, 0), mode="replicate")
+    image = F.conv2d(padded, kernel.view(1, 1, 1, -1).expand(channels, 1, 1, -1), groups=channels)
+    padded = F.pad(image, (0, 0, radius, radius), mode="replicate")
+    return F.conv2d(padded, kernel.view(1, 1, -1, 1).expand(channels, 1, -1, 1), groups=channels)[0]
+
+
+def neighbour_links(image: torch.Tensor, threshold: float, sigma: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which 4-neighbours belong together: (right [H, W-1], down [H-1, W]) bool.
+
+    ``image`` [C, H, W] float in [0, 1]; two neighbours are linked when every channel of the
+    (optionally blurred) image differs by less than ``threshold``.
+    """
+    image = _blur(image, sigma)
+    right = (image[:, :, 1:] - image[:, :, :-1]).abs().amax(0) < threshold  # [H, W-1]
+    down = (image[:, 1:, :] - image[:, :-1, :]).abs().amax(0) < threshold  # [H-1, W]
+    return right, down
+
+
+def _neighbour_min(labels: torch.Tensor, right: torch.Tensor, down: torch.Tensor, big: int) -> torch.Tensor:
+    """Per pixel the smallest label among itself and its linked 4-neighbours ([H, W] long)."""
+    out = labels.clone()
+    fill = torch.full_like(labels[:, :1], big)
+    from_right = torch.where(right, labels[:, 1:], big)  # value each pixel sees on its right
+    from_left = torch.where(right, labels[:, :-1], big)
+    out = torch.minimum(out, torch.cat((from_right, fill), 1))
+    out = torch.minimum(out, torch.cat((fill, from_left), 1))
+    fill = torch.full_like(labels[:1], big)
+    from_down = torch.where(down, labels[1:], big)
+    from_up = torch.where(down, labels[:-1], big)
+    out = torch.minimum(out, torch.cat((from_down, fill), 0))
+    return torch.minimum(out, torch.cat((fill, from_up), 0))
+
+
+def connected_components(right: torch.Tensor, down: torch.Tensor, max_rounds: int = 4096) -> torch.Tensor:
+    """Component id of every pixel ([H, W] long, ids 0..K-1 in order of first pixel) from the links."""
+    height, width = down.shape[0] + 1, right.shape[1] + 1
+    big = height * width
+    labels = torch.arange(big, device=right.device).view(height, width)
+    for _ in range(max_rounds):
+        hooked = _neighbour_min(labels, right, down, big)
+        # pointer jumping: a label is a pixel index of the same component; follow it twice
+        flat = hooked.flatten()
+        flat = flat[flat]
+        flat = flat[flat]
+        hooked = flat.view(height, width)
+        if torch.equal(hooked, labels):
+            break
+        labels = hooked
+    _, compact = torch.unique(labels.flatten(), return_inverse=True)
+    return compact.view(height, width)
+
+
+def relabel_small(labels: torch.Tensor, min_pixels: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Components with fewer than ``min_pixels`` pixels become -1; others renumbered 0..S-1.
+
+    Returns (labels [H, W] long, pixel count of each kept segment [S]).
+    """
+    counts = torch.bincount(labels.flatten())
+    keep = counts >= min_pixels
+    new_id = torch.cumsum(keep.long(), 0) - 1
+    new_id = torch.where(keep, new_id, torch.full_like(new_id, -1))
+    return new_id[labels], counts[keep]
+
+
+def propagate_labels(labels: torch.Tensor, region: torch.Tensor, max_rounds: int = 4096) -> torch.Tensor:
+    """Fill the -1 pixels of ``labels`` from labelled 4-neighbours of the same ``region`` id.
+
+    Geodesic nearest-seed growth (each round extends every labelled area by one pixel, a tie taking
+    the larger label), so a label never crosses from one region into another: pixels of a face are
+    filled only from seeds on that face. Pixels whose region holds no seed stay -1.
+    """
+    labels = labels.clone()
+    for _ in range(max_rounds):
+        empty = labels < 0
+        if not bool(empty.any()):
+            break
+        grown = labels.clone()
+        for dim, step in ((0, 1), (0, -1), (1, 1), (1, -1)):
+            shifted = torch.roll(labels, step, dims=dim)
+            same = torch.roll(region, step, dims=dim) == region
+            # torch.roll wraps around: the wrapped row/column is not a neighbour
+            edge = torch.zeros_like(same)
+            index = 0 if step > 0 else -1
+            edge.select(dim, index).fill_(True)
+            take = empty & same & ~edge & (shifted > grown)
+            grown = torch.where(take, shifted, grown)
+        if torch.equal(grown, labels):
+            break
+        labels = grown
+    return labels

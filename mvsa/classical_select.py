@@ -1,0 +1,119 @@
+"""Choosing each pixel's depth among plane hypotheses and the sweep, for :mod:`mvsa.classical`.
+
+Every pixel has a few *candidate* depths (``K`` slots): the plane its segment's nearest inlier
+gave it, each plane fitted in its own segment, the first plane of each adjacent segment (a wall
+that continues behind an object, a face whose own fit failed) and the sweep's depth. Each slot is a
+depth map; each is scored with the same multi-view photometric cost (truncated colour difference to
+the sources, mean of the best ``top_k`` sources that see the point, so occluded sources do not count),
+aggregated two ways (segment-based stereo, after Klaus et al. 2006):
+
+- over the segment's **boundary band** (pixels near an image edge): a wrong plane moves the face's
+  outline off the face in the other views, so its colours stop matching there, while inside a
+  uniform face every depth matches (the interior would only add noise);
+- over a **window** around the pixel, which separates hypotheses near edges and in texture.
+
+The pixel takes the slot with the lowest sum. The sweep's slot pays ``sweep_penalty`` so that ties on
+uniform faces go to the planes.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from mvsa.geometry import reproject_depth, sample_image
+
+__all__ = ["candidate_table", "colour_cost", "select_depth"]
+
+
+def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int, max_neighbours: int,
+                    offsets: tuple[int, ...] = (2, 5)) -> torch.Tensor:
+    """[S, C] plane ids (round * S + segment; -1 = none): the segment's own planes, then its neighbours' first planes.
+
+    ``plane_ok`` [rounds * S] bool; ``segments`` [h, w] (-1 = none). Neighbours are segments met at
+    ``offsets`` pixels to the right or below, ordered by how often (the length of the shared edge).
+    """
+    device = segments.device
+    num_segments = plane_ok.numel() // rounds
+    seg = torch.arange(num_segments, device=device)
+    own_seg = seg.repeat(rounds)
+    own_plane = torch.arange(rounds * num_segments, device=device)
+    keep = plane_ok
+    entries_seg, entries_plane = [own_seg[keep]], [own_plane[keep]]
+    entries_prio = [torch.full_like(own_seg[keep], 1 << 40) - own_plane[keep] // max(num_segments, 1)]
+    pairs = []
+    for off in offsets:
+        for a, b in ((segments[:, :-off], segments[:, off:]), (segments[:-off], segments[off:])):
+            differ = (a != b) & (a >= 0) & (b >= 0)
+            pairs += [torch.stack((a[differ], b[differ]), 1), torch.stack((b[differ], a[differ]), 1)]
+    if pairs:
+        pairs = torch.cat(pairs)
+        keys, counts = torch.unique(pairs[:, 0] * num_segments + pairs[:, 1], return_counts=True)
+        a, b = keys // num_segments, keys % num_segments
+        ok = plane_ok[b]  # the neighbour's first plane (round 0 id = segment id)
+        entries_seg.append(a[ok])
+        entries_plane.append(b[ok])
+        entries_prio.append(counts[ok])
+    seg_e, plane_e, prio_e = torch.cat(entries_seg), torch.cat(entries_plane), torch.cat(entries_prio)
+    order = torch.argsort(prio_e, descending=True, stable=True)
+    order = order[torch.argsort(seg_e[order], stable=True)]
+    seg_e, plane_e = seg_e[order], plane_e[order]
+    count = torch.bincount(seg_e, minlength=num_segments)
+    start = torch.cumsum(count, 0) - count
+    rank = torch.arange(len(seg_e), device=device) - start[seg_e]
+    width = rounds + max_neighbours
+    table = torch.full((num_segments, width), -1, dtype=torch.long, device=device)
+    fits = rank < width
+    table[seg_e[fits], rank[fits]] = plane_e[fits]
+    return table
+
+
+def colour_cost(image: torch.Tensor, src_images: torch.Tensor, K: torch.Tensor, src_K: torch.Tensor,
+                world_T_cam: torch.Tensor, src_world_T_cam: torch.Tensor, depth: torch.Tensor,
+                truncation: float, top_k: int) -> torch.Tensor:
+    """[h, w] photometric cost of a depth map: per source the max-channel |colour difference| truncated at
+    ``truncation`` (also where the point is outside the source or behind it), mean of the ``top_k`` lowest."""
+    f64 = torch.float64
+    num_src = src_images.shape[0]
+    valid = depth > 0
+    safe = torch.where(valid, depth, torch.ones_like(depth)).to(f64)
+    uv, z = reproject_depth(safe[None].expand(num_src, -1, -1), K.to(f64), world_T_cam.to(f64)[None].expand(num_src, 4, 4),
+                            src_K.to(f64), src_world_T_cam.to(f64))  # [M, h, w, 2], [M, h, w]
+    warped, inside = sample_image(src_images, uv.float())  # [M, 3, h, w], [M, h, w]
+    diff = (warped - image[None]).abs().amax(1).clamp_max(truncation)  # [M, h, w]
+    # a source that does not see the point says nothing about it: leave it out of the best top_k
+    seen = inside & (z > 0)
+    diff = torch.where(seen, diff, torch.full_like(diff, 2.0 * truncation))
+    best = diff.topk(min(top_k, num_src), dim=0, largest=False).values  # [k, h, w]
+    usable = best <= truncation
+    count = usable.sum(0)
+    cost = torch.where(usable, best, torch.zeros_like(best)).sum(0) / count.clamp_min(1)
+    cost = torch.where(count > 0, cost, torch.full_like(cost, truncation))
+    return torch.where(valid, cost, torch.full_like(cost, float("inf")))
+
+
+def select_depth(costs: torch.Tensor, segments: torch.Tensor, band: torch.Tensor, window: int, sweep_slot: int,
+                 sweep_penalty: float, invalid_cost: float) -> torch.Tensor:
+    """Slot index per pixel [h, w] minimising segment-mean + window-mean cost; ``costs`` [K, h, w] (inf = no
+    candidate there, counted as ``invalid_cost`` in the means so that a plane valid on part of a face gains nothing)."""
+    num_slots, h, w = costs.shape
+    finite = torch.isfinite(costs)
+    bounded = torch.where(finite, costs, torch.full_like(costs, invalid_cost))
+    # segment means per slot ([S, K]); pixels without a segment use their own cost only
+    num_segments = int(segments.max()) + 1 if int(segments.max()) >= 0 else 0
+    total = bounded.clone()
+    if num_segments:
+        seg = segments.flatten()
+        inseg = seg >= 0
+        counted = inseg & band.flatten()
+        sums = torch.zeros(num_segments, num_slots, dtype=costs.dtype, device=costs.device)
+        sums.index_add_(0, seg[counted], bounded.flatten(1).T[counted])
+        sizes = torch.bincount(seg[counted], minlength=num_segments).clamp_min(1).to(costs.dtype)
+        seg_mean = (sums / sizes[:, None]).T  # [K, S]
+        total = total + torch.where(inseg, seg_mean[:, seg.clamp_min(0)], torch.zeros_like(bounded.flatten(1))).view(num_slots, h, w)
+    pad = window // 2
+    win = F.avg_pool2d(bounded[:, None], window, stride=1, padding=pad, count_include_pad=False)[:, 0]
+    total = total - bounded + win  # window mean replaces the pixel's own cost
+    total[sweep_slot] += sweep_penalty
+    total = torch.where(finite, total, torch.full_like(total, float("inf")))
+    return total.argmin(0)
