@@ -134,7 +134,10 @@ def _run(args: list[str]) -> subprocess.CompletedProcess:
 def test_two_gloo_ranks_train_what_one_process_trains_on_the_whole_batch(tmp_path, room):
     flags = ["train-mvsa", "--data", str(room), "--kind", "tiny", "--resolution", "64x64", "--max-steps", "2",
              "--grad-accumulation", "2", "--num-sources", "2", "--hold-out-every", "4", "--val-every", "2",
-             "--val-frames", "1", "--no-tensorboard", "--num-threads", "1", "--lr-decay-steps", "1000"]
+             "--val-frames", "1", "--no-tensorboard", "--num-threads", "1", "--lr-decay-steps", "1000",
+             # lr = eps >> |gradient|: AdamW's update becomes ~ the gradient itself (linear in it), so
+             # float rounding cannot flip the sign of a near-zero gradient's step (biases before a BN)
+             "--adam-eps", "1e4", "--lr", "1e4", "--lr-mono-encoder", "1e4", "--lr-decoder", "1e4", "--weight-decay", "0"]
     two = _run(["-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "mvsa_splat",
                 *flags, "--batch-size", "1", "--output", str(tmp_path / "two")])
     assert two.returncode == 0, (two.stdout + two.stderr)[-3000:]
@@ -143,11 +146,14 @@ def test_two_gloo_ranks_train_what_one_process_trains_on_the_whole_batch(tmp_pat
     a = mvsa.load_model(tmp_path / "one" / "model.ckpt")
     b = mvsa.load_model(tmp_path / "two" / "model.ckpt")
     init = _initial_state(_config(tmp_path, "x", kind="tiny", resolution="64x64"))
+    unused = set(unused_parameter_names(a))
+    ulp = torch.finfo(torch.float32).eps
     for (name, pa), (_, pb) in zip(a.named_parameters(), b.named_parameters()):
-        step = (pa.detach() - init[name]).abs().max()
-        diff = (pa.detach() - pb.detach()).abs().max()
-        # AdamW moves a parameter by ~lr per step whatever its gradient; the two runs agree far closer
-        assert diff <= 1e-3 * max(float(step), 1e-12) + 1e-7, (name, float(diff), float(step))
+        step = float((pa.detach() - init[name]).abs().max())
+        diff = float((pa.detach() - pb.detach()).abs().max())
+        assert name not in unused or step == 0, name  # (biases just before a batch norm get no gradient either)
+        # to float tolerance: a thousandth of the distance trained, or a few ulp of the weights
+        assert diff <= 1e-3 * step + 4 * ulp * float(pa.detach().abs().max()), (name, diff, step)
     summary = json.loads((tmp_path / "two" / "train_summary.json").read_text())
     assert summary["world_size"] == 2 and summary["validation_end"]["frames"] == 1
 

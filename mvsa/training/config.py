@@ -49,6 +49,8 @@ class TrainConfig:
     """Learning rate of the cost-volume ViT and the DPT decoder (official 5e-5)."""
     weight_decay: float = 1e-4
     """AdamW weight decay of every group (official 1e-4)."""
+    adam_eps: float = 1e-8
+    """AdamW epsilon (official: PyTorch's default 1e-8)."""
     lr_decay_steps: int = 70000
     """Schedule length: the ViT/decoder rates fall linearly to 0.001x over it, the matching rate
     drops to 0.1x after it and 0.01x after 8/7 of it (official 70000; use ~max-steps for short runs)."""
@@ -93,7 +95,7 @@ class TrainConfig:
 
 RESUME_KEYS = (
     "kind", "resolution", "batch_size", "grad_accumulation", "num_sources", "min_sources", "lr",
-    "lr_mono_encoder", "lr_decoder", "weight_decay", "lr_decay_steps", "freeze", "batch_norm",
+    "lr_mono_encoder", "lr_decoder", "weight_decay", "adam_eps", "lr_decay_steps", "freeze", "batch_norm",
     "flip_probability", "augment", "seed", "world_size", "data",
 )
 """Settings a resumed run must share with the checkpoint (the data schedule depends on them)."""

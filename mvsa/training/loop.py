@@ -157,7 +157,7 @@ def train(config: TrainConfig, scenes: list[Scene], log: Callable[[str], None] =
     optimizer = torch.optim.AdamW(
         parameter_groups(model, {"matching": config.lr, "mono_encoder": config.lr_mono_encoder, "decoder": config.lr_decoder},
                          config.weight_decay),
-        lr=config.lr, weight_decay=config.weight_decay,
+        lr=config.lr, weight_decay=config.weight_decay, eps=config.adam_eps,
     )
     settings = _settings(config, model, info.world_size, scenes)
     start = _resume(config, output, settings, model, optimizer, say)
