@@ -32,6 +32,8 @@ class TrainConfig:
     128x96) or the size --init was trained at."""
     max_steps: int = 1000
     """Optimiser steps to train (a resumed run continues up to this many)."""
+    time_budget_minutes: Optional[float] = None
+    """Stop (with a checkpoint, validation and model.ckpt) once training has run this long; None = no limit."""
     batch_size: int = 2
     """References per micro-batch on each rank (official: 16 per GPU)."""
     grad_accumulation: int = 2

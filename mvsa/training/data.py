@@ -119,6 +119,7 @@ class TrainingData:
         num_sources: int,
         augment: AugmentConfig,
         seed: int = 0,
+        for_training: bool = True,
     ) -> None:
         if not scenes:
             raise TrainingDataError("no training scene: pass at least one capture with ground-truth depth")
@@ -128,7 +129,7 @@ class TrainingData:
         self.augment = augment
         self.seed = int(seed)
         self.items = self._items(train=True)
-        if not self.items:
+        if not self.items and for_training:
             raise TrainingDataError("no training frame left after holding out the validation frames; hold out fewer")
 
     def _items(self, train: bool) -> list[Item]:

@@ -41,6 +41,9 @@ from mvsa.training.validation import evaluate
 
 __all__ = ["TrainingError", "train", "build_training_model", "parse_resolution"]
 
+VAL_KEYS = ("abs_rel", "inlier_1.03", "abs_rel_true_range", "inlier_1.03_true_range")
+"""Validation metrics logged (val/<key>): inference path (heuristic range) and true range given."""
+
 
 class TrainingError(ValueError):
     """A run that cannot start or continue (the message names the option and the fix)."""
@@ -178,10 +181,12 @@ def train(config: TrainConfig, scenes: list[Scene], log: Callable[[str], None] =
         if not (val_items and config.val_every > 0 and info.is_main):
             return None
         result = evaluate(model, data, val_items, config.val_frames, config.val_previews, device=info.device)
-        logger.scalars(step, "val", {"abs_rel": result["abs_rel"], "inlier_1.03": result["inlier_1.03"]})
+        known = evaluate(model, data, val_items, config.val_frames, device=info.device, depth_range="true")
+        result.update({"abs_rel_true_range": known["abs_rel"], "inlier_1.03_true_range": known["inlier_1.03"]})
+        logger.scalars(step, "val", {k: result[k] for k in VAL_KEYS})
         logger.images(step, result["previews"])
         say(f"train-mvsa: step {step} validation on {result['frames']} frames: abs-rel {result['abs_rel']:.4f}, "
-            f"tau<1.03 {result['inlier_1.03']:.3f}")
+            f"tau<1.03 {result['inlier_1.03']:.3f} (true range given: {known['abs_rel']:.4f}, {known['inlier_1.03']:.3f})")
         return result
 
     first_val = validate(0) if start == 0 else None
@@ -189,6 +194,7 @@ def train(config: TrainConfig, scenes: list[Scene], log: Callable[[str], None] =
     last_val, skipped, tick = first_val, 0, time.perf_counter()
     pool = ThreadPoolExecutor(1) if config.loader_threads > 0 else None
     batches = _micro_batches(data, config, info, start * config.grad_accumulation, pool)
+    started, final = time.perf_counter(), config.max_steps
     try:
         for step in range(start, config.max_steps):
             lrs = set_learning_rates(optimizer, step, config.lr_decay_steps)
@@ -213,31 +219,37 @@ def train(config: TrainConfig, scenes: list[Scene], log: Callable[[str], None] =
                 say(f"train-mvsa: step {step + 1}: non-finite loss, step skipped ({skipped} so far)")
             optimizer.zero_grad(set_to_none=True)
             done = step + 1
-            if done % config.log_every == 0 or done == config.max_steps:
+            if config.time_budget_minutes is not None:
+                spent = time.perf_counter() - started > 60 * config.time_budget_minutes
+                if dist_utils.mean_over_ranks({"stop": float(spent)}, info)["stop"] > 0:  # rank 0's clock decides for all
+                    final = done
+            if done % config.log_every == 0 or done == final:
                 means = dist_utils.mean_over_ranks(sums, info)
                 elapsed = time.perf_counter() - tick
                 logger.scalars(done, "train", {**means, **{f"lr/{k}": v for k, v in lrs.items()}})
-                say(f"train-mvsa: step {done}/{config.max_steps} loss {means['loss']:.4f} "
+                say(f"train-mvsa: step {done}/{final} loss {means['loss']:.4f} "
                     f"(ms {means['ms_loss']:.4f}, grad {means['grad_loss']:.4f}, normals {means['normals_loss']:.4f}, "
                     f"sky {means.get('sky_loss', 0.0):.4f}) {elapsed / config.log_every:.2f} s/step")
                 tick = time.perf_counter()
-            if config.val_every > 0 and (done % config.val_every == 0 or done == config.max_steps):
+            if config.val_every > 0 and (done % config.val_every == 0 or done == final):
                 last_val = validate(done)
                 dist_utils.barrier(info)
-            if done % max(config.checkpoint_every, 1) == 0 or done == config.max_steps:
+            if done % max(config.checkpoint_every, 1) == 0 or done == final:
                 if info.is_main:
                     save_training_checkpoint(checkpoint_path(output, done), model, optimizer, done, settings)
                     prune_checkpoints(output, config.keep_checkpoints)
                 dist_utils.barrier(info)
+            if done == final:
+                break
     finally:
         if pool:
             pool.shutdown(wait=True, cancel_futures=True)
         logger.close()
     summary = {
-        "steps": config.max_steps, "resumed_from": start, "skipped_steps": skipped, "kind": model.kind,
+        "steps": final, "resumed_from": start, "seconds": round(time.perf_counter() - started, 1), "skipped_steps": skipped, "kind": model.kind,
         "resolution_hw": list(model.resolution), "world_size": info.world_size,
-        "validation_start": None if first_val is None else {k: first_val[k] for k in ("abs_rel", "inlier_1.03", "frames")},
-        "validation_end": None if last_val is None else {k: last_val[k] for k in ("abs_rel", "inlier_1.03", "frames")},
+        "validation_start": None if first_val is None else {k: first_val[k] for k in (*VAL_KEYS, "frames")},
+        "validation_end": None if last_val is None else {k: last_val[k] for k in (*VAL_KEYS, "frames")},
         "model": str(output / "model.ckpt"),
     }
     if info.is_main:

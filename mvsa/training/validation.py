@@ -1,7 +1,7 @@
 """Validation on held-out frames with the RMVD metrics (abs-rel, tau < 1.03) and depth previews.
 
 Each held-out reference is predicted the way inference runs (``predict``: the pose heuristic's
-range, one refinement pass, its candidate sources in order), on the images resized (centred
+range, one refinement pass, its candidate sources in order; or with its true depth range given), on the images resized (centred
 largest crop of the model's aspect) to the model resolution, against its true depth resized with
 nearest neighbours. Metrics are per image, then averaged (RMVD); sky / missing depth is ignored.
 Anything with ``MVSA.predict``'s signature works (``mvsa.planesweep.PlaneSweep`` too).
@@ -63,8 +63,16 @@ def evaluate(
     max_frames: int | None = None,
     previews: int = 0,
     device: str | torch.device = "cpu",
+    depth_range: str = "heuristic",
 ) -> dict[str, Any]:
-    """``{"abs_rel", "inlier_1.03", "frames", "per_frame": [...], "previews": [uint8 arrays]}``."""
+    """``{"abs_rel", "inlier_1.03", "frames", "per_frame": [...], "previews": [uint8 arrays]}``.
+
+    ``depth_range``: "heuristic" (inference: the pose heuristic's range, one refinement pass) or
+    "true" (the reference's true depth range given, one pass: what training sees, without the
+    perturbation; RMVD's known-range setting).
+    """
+    if depth_range not in ("heuristic", "true"):
+        raise ValueError(f"depth_range must be 'heuristic' or 'true', got {depth_range!r}")
     chosen = items if max_frames is None or len(items) <= max_frames else [
         items[i] for i in np.linspace(0, len(items) - 1, max_frames).round().astype(int)
     ]
@@ -73,9 +81,12 @@ def evaluate(
     with context:
         for item in chosen:
             s = data.sample(item, 0, num_sources=len(item.sources), augment=False)
+            known = depth_range == "true"
             pred = predictor.predict(
                 s["ref_image"][None].to(device), s["src_images"][None].to(device), s["K"][None],
                 s["ref_world_T_cam"][None], s["src_world_T_cam"][None], src_K=s["src_K"][None],
+                depth_range=(float(s["min_depth"]), float(s["max_depth"])) if known else None,
+                num_refinements=0 if known else 1,
             )
             depth = pred.depth[0].float().cpu()
             gt = s["depth"]
