@@ -203,3 +203,55 @@ def test_cli_errors_are_one_line(tmp_path, room):
     proc = _run(["-m", "mvsa_splat", "train-mvsa", "--data", str(room), "--kind", "tiny", "--resolution", "70x64",
                  "--output", str(tmp_path / "o")])
     assert proc.returncode == 2 and "multiples of 16" in proc.stdout
+
+
+def test_gradient_checkpointing_gives_the_same_gradients(scene):
+    from mvsa.training.data import collate
+    from mvsa.training.hooks import enable_gradient_checkpointing
+    from mvsa.training.step import TrainForward, batch_loss
+
+    data = TrainingData([scene], (64, 64), 2, AugmentConfig(), seed=0)
+    batch = collate([data.sample(data.items[i], i, 2) for i in range(2)])
+    grads = []
+    for checkpointed in (False, True):
+        torch.manual_seed(0)
+        model = mvsa.build_model("tiny", (64, 64))
+        make_trainable(model)
+        if checkpointed:
+            assert enable_gradient_checkpointing(model) == 8  # 4 mono + 4 cost-volume ViT blocks
+        model.train()
+        batch_loss(TrainForward(model, batched_matching=False)(batch, flip=True), batch)["loss"].backward()
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    for name, g in grads[0].items():
+        torch.testing.assert_close(grads[1][name], g, rtol=1e-4, atol=1e-6, msg=name)
+    assert list(model.state_dict()) == list(mvsa.build_model("tiny", (64, 64)).state_dict())  # names unchanged
+
+
+def test_nerfstudio_depth_file_path_frames_train(tmp_path, room):
+    """A nerfstudio capture whose frames carry 16-bit millimetre PNGs (no ground_truth.json)."""
+    import shutil
+
+    from PIL import Image
+
+    from mvsa_splat.train_mvsa import capture_scene
+
+    capture = tmp_path / "sensor"
+    shutil.copytree(room, capture, ignore=shutil.ignore_patterns("ground_truth*", "colmap*", "sparse"))
+    meta = json.loads((capture / "transforms.json").read_text())
+    (capture / "depth").mkdir()
+    for frame in meta["frames"]:
+        stem = Path(frame["file_path"]).stem
+        true = np.load(room / "ground_truth" / "depth" / f"{stem}.npy")
+        Image.fromarray(np.round(true * 1000).astype(np.uint16)).save(capture / "depth" / f"{stem}.png")
+        frame["depth_file_path"] = f"depth/{stem}.png"
+    (capture / "transforms.json").write_text(json.dumps(meta))
+    scene = capture_scene(capture, hold_out_every=0, depth_unit_scale=0.001)
+    assert all(v.depth_path.suffix == ".png" and not v.invalid_is_sky for v in scene.views)
+    data = TrainingData([scene], (64, 64), 2, AugmentConfig(), seed=0)
+    s = data.sample(data.items[1], 0, 2, augment=False)
+    ref = data.items[1].ref
+    truth = TrainingData([capture_scene(room, 0, 1.0)], (64, 64), 2, AugmentConfig()).sample(data.items[1], 0, 2, augment=False)
+    valid = truth["depth"] > 0
+    assert ref == data.items[1].ref and torch.allclose(s["depth"][valid], truth["depth"][valid], atol=6e-4)
+    assert torch.isnan(s["sky"][~valid]).all() and (s["sky"][valid] == 0).all()  # holes are unknown, not sky

@@ -24,7 +24,7 @@ from torch import nn
 from mvsa.atomic_io import atomic_write_json
 from mvsa.checkpoint import load_model, save_model
 from mvsa.config import check_resolution
-from mvsa.training import distributed as dist_utils
+import mvsa.training.distributed as dist_utils
 from mvsa.training.augment import AugmentConfig
 from mvsa.training.checkpoints import (
     CHECKPOINT_DIR, checkpoint_path, latest_checkpoint, load_training_checkpoint, prune_checkpoints,
