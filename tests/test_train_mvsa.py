@@ -124,6 +124,32 @@ def test_resume_is_bit_identical(tmp_path, scene):
     assert model.kind == "tiny" and model.resolution == (64, 64)
     with pytest.raises(ValueError, match="--overwrite"):
         train(dataclasses.replace(part, max_steps=5, lr=2e-3), [scene], log=lambda _m: None)
+    # --init starts a new run from a file's weights
+    tuned = dataclasses.replace(part, output=tmp_path / "tuned", init=part.output / "model.ckpt", kind=None, max_steps=0)
+    train(tuned, [scene], log=lambda _m: None)
+    started = mvsa.load_model(tuned.output / "model.ckpt").state_dict()
+    assert all(torch.equal(v, started[k]) for k, v in model.state_dict().items())
+
+
+def test_validation_is_logged_with_previews(tmp_path, room):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from mvsa_splat.train_mvsa import capture_scene
+
+    held = capture_scene(room, hold_out_every=4, depth_unit_scale=1.0)
+    config = _config(tmp_path, "val", max_steps=1, batch_size=1, grad_accumulation=1, num_sources=2, val_every=1,
+                     val_frames=2, val_previews=1, tensorboard=True)
+    summary = train(config, [held], log=lambda _m: None)
+    assert summary["validation_start"]["frames"] == 2 and summary["validation_end"]["frames"] == 2
+    rows = [r for r in read_metrics(config.output) if r["kind"] == "val"]
+    assert [r["step"] for r in rows] == [0, 1]
+    assert all(0 <= r["inlier_1.03_true_range"] <= 1 and r["abs_rel"] > 0 for r in rows)
+    events = EventAccumulator(str(config.output / "tensorboard"), size_guidance={"images": 0})
+    events.Reload()
+    assert "val/abs_rel" in events.Tags()["scalars"] and "train/loss" in events.Tags()["scalars"]
+    assert events.Tags()["images"] == ["val/preview_0"]
+    image = events.Images("val/preview_0")[0]
+    assert (image.width, image.height) == (3 * 64, 64)  # image | true depth | predicted depth
 
 
 def _run(args: list[str]) -> subprocess.CompletedProcess:
