@@ -21,7 +21,10 @@ from torch import nn
 from mvsa.atomic_io import atomic_path
 from mvsa.checkpoint import DROPPED_PREFIXES, FORMAT, FORMAT_VERSION, CheckpointError, _torch_load
 
-__all__ = ["CHECKPOINT_DIR", "save_training_checkpoint", "load_training_checkpoint", "latest_checkpoint", "prune_checkpoints"]
+__all__ = [
+    "CHECKPOINT_DIR", "checkpoint_path", "save_training_checkpoint", "load_training_checkpoint", "restore_rng",
+    "latest_checkpoint", "prune_checkpoints",
+]
 
 CHECKPOINT_DIR = "checkpoints"
 _NAME = re.compile(r"^step_(\d{8})\.ckpt$")

@@ -7,8 +7,8 @@ stay the inference code the parity tests pin down).
   volume, which autograd must not see concurrently, so a training forward runs the sweep on one
   thread (pre/post hooks on ``cost_volume``). Parameters the forward never uses (DINOv2's
   ``mask_token``, the cost-volume ViT's own patch embedding and final norm, blocks past the last
-  one read, the deepest DPT fusion block's skip unit) stop requiring gradients, so every trainable parameter trains and DDP needs no
-  ``find_unused_parameters``.
+  one read, the deepest DPT fusion block's skip unit) stop requiring gradients, so every
+  trainable parameter trains and DDP needs no ``find_unused_parameters``.
 - :class:`PriorFlip`: the official flip augmentation of the image-prior branch: the mono encoder
   and the matching encoder see the mirrored images, the cost volume is swept in the true geometry
   and mirrored to meet the mirrored prior, and the predictions are mirrored back.

@@ -96,8 +96,9 @@ def _resume(config: TrainConfig, output: Path, settings: dict, model: nn.Module,
     saved = state["training"]["settings"]
     changed = [k for k in RESUME_KEYS if saved.get(k) != settings.get(k)]
     if changed:
+        diffs = ", ".join(f"{k}: {saved.get(k)!r} -> {settings.get(k)!r}" for k in changed)
         raise TrainingError(
-            f"{output} holds a run with other settings ({', '.join(f'{k}: {saved.get(k)!r} -> {settings.get(k)!r}' for k in changed)}); "
+            f"{output} holds a run with other settings ({diffs}); "
             "pass the same settings to resume it, or --overwrite to start again"
         )
     model.load_state_dict(state["state_dict"])
@@ -246,7 +247,8 @@ def train(config: TrainConfig, scenes: list[Scene], log: Callable[[str], None] =
             pool.shutdown(wait=True, cancel_futures=True)
         logger.close()
     summary = {
-        "steps": final, "resumed_from": start, "seconds": round(time.perf_counter() - started, 1), "skipped_steps": skipped, "kind": model.kind,
+        "steps": final, "resumed_from": start, "seconds": round(time.perf_counter() - started, 1),
+        "skipped_steps": skipped, "kind": model.kind,
         "resolution_hw": list(model.resolution), "world_size": info.world_size,
         "validation_start": None if first_val is None else {k: first_val[k] for k in (*VAL_KEYS, "frames")},
         "validation_end": None if last_val is None else {k: last_val[k] for k in (*VAL_KEYS, "frames")},
