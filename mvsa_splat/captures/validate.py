@@ -107,8 +107,8 @@ class MapsCheck:
         if not self.frames:
             return None
         shown = ", ".join(self.frames[:8]) + (", ..." if len(self.frames) > 8 else "")
-        first = next(iter(self.bad.values()), None)
-        detail = f" (e.g. {first})" if first else ""
+        reasons = list(self.bad.values())[:3]
+        detail = f" ({'; '.join(reasons)}{'; ...' if len(self.bad) > 3 else ''})" if reasons else ""
         return (f"{len(self.frames)} of {self.views} training views have no complete MVSA maps in {self.folder}: "
                 f"{shown}{detail}; recompute only those with `{self.command}`")
 

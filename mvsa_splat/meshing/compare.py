@@ -77,11 +77,35 @@ class MeshComparison:
 # ---------------------------------------------------------------------------------------- meshes
 
 
+def check_ply(path: Path) -> None:
+    """Parse the PLY with plyfile first: open3d's reader crashes the process (SIGSEGV) on some
+    damaged headers (found by tests/test_fuzz_inputs.py) instead of reporting them."""
+    from plyfile import PlyData
+
+    try:
+        ply = PlyData.read(str(path))
+    except Exception as err:  # noqa: BLE001 - PlyParseError, ValueError, EOFError, ... on a damaged file
+        raise MeshFileError(f"{path}: not a readable PLY file ({type(err).__name__}: {err}); export the mesh again") from None
+    names = [element.name for element in ply.elements]
+    if "vertex" not in names:
+        raise MeshFileError(f"{path}: the PLY has no vertex element; export a triangle mesh")
+    count = len(ply["vertex"].data)
+    if "face" in names and len(ply["face"].data):
+        faces = ply["face"].data
+        key = next((n for n in ("vertex_indices", "vertex_index") if n in faces.dtype.names), None)
+        indices = np.concatenate([np.asarray(f, dtype=np.int64).ravel() for f in faces[key]]) if key else np.zeros(0)
+        if key is None or (indices.size and (indices.min() < 0 or indices.max() >= count)):
+            raise MeshFileError(f"{path}: the faces refer to vertices the file does not have ({count} vertices); "
+                                f"export the mesh again")
+
+
 def load_mesh(path: str | Path) -> o3d.geometry.TriangleMesh:
     """Read a triangle mesh; a clear error naming the file when it is missing, unreadable or empty."""
     path = Path(path)
     if not path.is_file():
         raise MeshFileError(f"{path}: mesh file not found")
+    if path.suffix.lower() == ".ply":
+        check_ply(path)
     mesh = o3d.io.read_triangle_mesh(str(path))
     if len(mesh.triangles) == 0:
         raise MeshFileError(
@@ -90,6 +114,10 @@ def load_mesh(path: str | Path) -> o3d.geometry.TriangleMesh:
     vertices = np.asarray(mesh.vertices)
     if not np.isfinite(vertices).all():
         raise MeshFileError(f"{path}: vertices contain NaN or inf")
+    triangles = np.asarray(mesh.triangles)
+    if triangles.min() < 0 or triangles.max() >= len(vertices):
+        raise MeshFileError(f"{path}: faces refer to vertex {int(triangles.max())} but the file has {len(vertices)} "
+                            f"vertices (a damaged or truncated file); export the mesh again")
     if triangle_areas(vertices, np.asarray(mesh.triangles)).sum() <= 0:
         raise MeshFileError(f"{path}: all triangles are degenerate (zero area)")
     return mesh

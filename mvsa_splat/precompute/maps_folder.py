@@ -322,7 +322,7 @@ class MapsFolder:
             raise MapFileError(f"{path}: {header}; {REWRITE}")
         try:
             array = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError, SyntaxError) as err:
+        except Exception as err:  # noqa: BLE001 - numpy's header parser raises many kinds on garbage
             raise MapFileError(f"{path}: not a readable .npy map ({err}); {REWRITE}") from None
         if not np.issubdtype(array.dtype, np.floating):
             raise MapFileError(f"{path}: expected floating-point values, got {array.dtype}; {REWRITE}")
@@ -340,8 +340,8 @@ def npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype] | str:
             read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             shape, _, dtype = read(handle)
             offset = handle.tell()
-    except (OSError, ValueError, EOFError, SyntaxError, TypeError) as err:
-        return f"not a readable .npy map ({err})"
+    except Exception as err:  # noqa: BLE001 - ValueError, SyntaxError, tokenize.TokenError, ... on garbage
+        return f"not a readable .npy map ({type(err).__name__}: {err})"
     expected = offset + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
     size = path.stat().st_size
     if size < expected:
