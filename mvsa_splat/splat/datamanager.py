@@ -6,8 +6,12 @@ Each batch gets, next to ``image`` [H, W, 3]:
   the factor nerfstudio's dataparser applied to the capture's poses), 0 = invalid (sky, no match);
 - ``mvsa_normal`` [H, W, 3] float32, unit vectors in the frame the model renders normals in (the
   OpenCV camera frame of gsplat's view matrices), facing the camera, 0 = invalid;
-- ``mvsa_confidence`` [H, W, 1] float32 in [0, 1] (1 when the precompute wrote none), 0 where
-  the depth is invalid.
+- ``mvsa_confidence`` [H, W, 1] float32 in [0, 1], 0 where the depth is invalid.
+
+Maps are attached only when they belong to the capture (``mvsa_splat.captures.validate.check_maps``:
+the index's capture fingerprint, every training view done with the index's settings, depth, normal and
+confidence complete, finite and at the image's size); otherwise ``MapsCoverage.problem()`` names the
+frames and the `mvsa_splat precompute --frames ...` command that recomputes only those.
 
 The maps are stored at the capture's image size; they are resized to the size of the image the
 dataset loads (nerfstudio's ``downscale_factor`` / ``camera_res_scale_factor``), and during training
