@@ -70,15 +70,16 @@ class _FusedComposite(torch.autograd.Function):
         from mvsa_splat.raster import fused
 
         C, H, W, D = bins.n_cameras, bins.height, bins.width, features.shape[-1]
-        arrays = [_numpy(x) for x in (means2d, conics, opacities, features)]
-        colour = np.zeros((C, H, W, D), dtype=arrays[3].dtype)
+        feats = _numpy(features)
+        colour = np.zeros((C, H, W, D), dtype=feats.dtype)
         trans = np.ones((C, H, W))  # float64: the backward divides it back
         last = np.zeros((C, H, W), np.int32)
         with _KERNEL_LOCK:
             _set_threads()
-            fused.composite_forward(bins.offsets, bins.ids, *arrays, W, H, bins.tile_size, bins.tile_width,
+            params = fused.splat_params(_numpy(means2d), _numpy(conics), _numpy(opacities))  # [M, 8]
+            fused.composite_forward(bins.offsets, bins.ids, params, feats, W, H, bins.tile_size, bins.tile_width,
                                     bins.n_tiles_cam, colour, trans, last)
-        ctx.bins, ctx.arrays, ctx.trans, ctx.last, ctx.abs_sink = bins, arrays, trans, last, abs_sink
+        ctx.bins, ctx.arrays, ctx.trans, ctx.last, ctx.abs_sink = bins, (params, feats), trans, last, abs_sink
         ctx.dtype = means2d.dtype
         return torch.from_numpy(colour), torch.from_numpy(trans).to(features.dtype)
 
@@ -89,7 +90,7 @@ class _FusedComposite(torch.autograd.Function):
         from mvsa_splat.raster import fused
 
         bins, arrays = ctx.bins, ctx.arrays
-        M, D = arrays[3].shape
+        M, D = arrays[1].shape
         with_abs = ctx.abs_sink is not None
         with _KERNEL_LOCK:
             _set_threads()

@@ -54,13 +54,31 @@ def bin_tiles(order, lo, hi, camera_ids, n_tiles_cam, tile_width, n_tiles):  # p
     return offsets, ids
 
 
+@nb.njit(cache=True, parallel=True, nogil=True)
+def splat_params(means2d, conics, opacities):  # pragma: no cover - jitted
+    """[M, 9] float64 per splat: mx, my, conic a, b, c, opacity, sigma_cut, row_reach, exp(-a).
+
+    sigma_cut = log(255 o) (+ margin): beyond it alpha <= 1/255; -1 when the splat can never
+    reach 1/255. row_reach = the ellipse sigma = sigma_cut's half height in pixels."""
+    M = means2d.shape[0]
+    out = np.empty((M, 9))
+    for g in nb.prange(M):
+        o = np.float64(opacities[g])
+        a, b, c = np.float64(conics[g, 0]), np.float64(conics[g, 1]), np.float64(conics[g, 2])
+        det = a * c - b * b
+        cut = math.log(255.0 * o) + SIGMA_MARGIN if o > ALPHA_MIN and a > 0.0 and det > 0.0 else -1.0
+        out[g, 0], out[g, 1] = means2d[g, 0], means2d[g, 1]
+        out[g, 2], out[g, 3], out[g, 4], out[g, 5], out[g, 6] = a, b, c, o, cut
+        out[g, 7] = math.sqrt(2.0 * cut * a / det) if cut >= 0.0 else 0.0
+        out[g, 8] = math.exp(-a) if cut >= 0.0 else 0.0
+    return out
+
+
 @nb.njit(cache=True, inline="always")
-def _splat(means2d, conics, opacities, g):  # pragma: no cover - jitted
-    """(mx, my, a, b, c, o, sigma_cut) of splat g, in float64; sigma_cut < 0: never visible."""
-    o = np.float64(opacities[g])
-    cut = math.log(255.0 * o) + SIGMA_MARGIN if o > ALPHA_MIN else -1.0
-    return (np.float64(means2d[g, 0]), np.float64(means2d[g, 1]), np.float64(conics[g, 0]),
-            np.float64(conics[g, 1]), np.float64(conics[g, 2]), o, cut)
+def _rows(params, g, y0, h):  # pragma: no cover - jitted
+    """Tile rows [iy0, iy1) that splat g's ellipse sigma = sigma_cut can reach (ROW_MARGIN wider)."""
+    reach, my = params[g, 7] + ROW_MARGIN, params[g, 1] - y0 - 0.5
+    return max(0, int(math.ceil(my - reach))), min(h, int(math.floor(my + reach)) + 1)
 
 
 @nb.njit(cache=True, inline="always")
@@ -68,7 +86,7 @@ def _row_span(dy, mx, a, b, c, cut, x0, w):  # pragma: no cover - jitted
     """Columns [ix0, ix1) of a tile row at offset dy whose pixels can have sigma <= cut: the
     chord of the ellipse 0.5 (a dx^2 + 2 b dx dy + c dy^2) = cut, widened by ROW_MARGIN pixels so
     that rounding never drops a pixel (each pixel is still tested exactly). Empty: ix0 >= ix1.
-    The conic is positive definite (project.py culls the rest)."""
+    The conic is positive definite (splat_params gives the others no sigma_cut)."""
     disc = b * b * dy * dy - a * (c * dy * dy - 2.0 * cut)
     if disc < 0.0:
         return 0, 0
@@ -80,13 +98,14 @@ def _row_span(dy, mx, a, b, c, cut, x0, w):  # pragma: no cover - jitted
 
 
 @nb.njit(cache=True, inline="always")
-def _row_start(dx, dy, a, b, c, o):  # pragma: no cover - jitted
-    """(o exp(-sigma), exp(-(sigma' - sigma))) at the first pixel dx of a row: along the row
-    sigma grows by a dx + a / 2 + b dy from one pixel to the next, and that step by a, so
-    o exp(-sigma) walks the row with two multiplications per pixel (exp(-a) the second factor).
-    Inside the chord sigma stays in [0, cut], so no factor overflows; ~1e-15 drift over a row."""
+def _row_start(dx, dy, a, b, c, o, n):  # pragma: no cover - jitted
+    """(o exp(-sigma), exp(-(sigma' - sigma))) at the first pixel dx of a row of n pixels: along
+    the row sigma grows by a dx + a / 2 + b dy from one pixel to the next, and that step by a,
+    so o exp(-sigma) walks the row with two multiplications per pixel (exp(-a) the second
+    factor). Inside the chord sigma stays in [0, cut], so no factor overflows; ~1e-15 drift
+    over a row. Rows of one pixel need no step (0)."""
     sigma = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy
-    return o * math.exp(-sigma), math.exp(-(a * dx + 0.5 * a + b * dy))
+    return o * math.exp(-sigma), (math.exp(-(a * dx + 0.5 * a + b * dy)) if n > 1 else 0.0)
 
 
 @nb.njit(cache=True, inline="always")
@@ -98,7 +117,7 @@ def _tile_box(t, n_tiles_cam, tile_width, tile_size, width, height):  # pragma: 
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def composite_forward(offsets, ids, means2d, conics, opacities, features, width, height, tile_size,
+def composite_forward(offsets, ids, params, features, width, height, tile_size,
                       tile_width, n_tiles_cam, colour, trans, last):  # pragma: no cover - jitted
     """Fills colour [C, H, W, D] (zeros in), trans [C, H, W] float64 (ones in) and last [C, H, W]
     int32 (zeros in: 1 + the list position of each pixel's last composited Gaussian)."""
@@ -116,16 +135,18 @@ def composite_forward(offsets, ids, means2d, conics, opacities, features, width,
         n_live = P
         for k in range(start, end):
             g = ids[k]
-            mx, my, a, b, c, o, cut = _splat(means2d, conics, opacities, g)
+            mx, my, a, b, c, o, cut = params[g, 0], params[g, 1], params[g, 2], params[g, 3], params[g, 4], \
+                params[g, 5], params[g, 6]
             if cut < 0.0:
                 continue
-            step_a = math.exp(-a)
-            for iy in range(h):
+            iy0, iy1 = _rows(params, g, y0, h)
+            step_a = params[g, 8]
+            for iy in range(iy0, iy1):
                 dy = y0 + iy + 0.5 - my
                 ix0, ix1 = _row_span(dy, mx, a, b, c, cut, x0, w)
                 if ix0 >= ix1:
                     continue
-                e, f = _row_start(x0 + ix0 + 0.5 - mx, dy, a, b, c, o)
+                e, f = _row_start(x0 + ix0 + 0.5 - mx, dy, a, b, c, o, ix1 - ix0)
                 for ix in range(ix0, ix1):
                     p = iy * w + ix
                     alpha = min(ALPHA_MAX, e)
@@ -154,7 +175,7 @@ def composite_forward(offsets, ids, means2d, conics, opacities, features, width,
 
 
 @nb.njit(cache=True, parallel=True, nogil=True)
-def composite_backward(offsets, ids, means2d, conics, opacities, features, width, height, tile_size,
+def composite_backward(offsets, ids, params, features, width, height, tile_size,
                        tile_width, n_tiles_cam, trans, last, g_colour, g_trans, grads,
                        with_abs):  # pragma: no cover - jitted
     """Adds dL/d(means2d, conics, opacities, features) and, with_abs, the per-pixel absolute
@@ -185,19 +206,21 @@ def composite_backward(offsets, ids, means2d, conics, opacities, features, width
         g_feat = np.empty(D)
         for k in range(k_end - 1, -1, -1):
             g = ids[start + k]
-            mx, my, a, b, c, o, cut = _splat(means2d, conics, opacities, g)
+            mx, my, a, b, c, o, cut = params[g, 0], params[g, 1], params[g, 2], params[g, 3], params[g, 4], \
+                params[g, 5], params[g, 6]
             if cut < 0.0:
                 continue
+            iy0, iy1 = _rows(params, g, y0, h)
             g_mx = g_my = g_a = g_b = g_c = g_o = abs_x = abs_y = 0.0
             g_feat[:] = 0.0
             hit = False
-            step_a = math.exp(-a)
-            for iy in range(h):
+            step_a = params[g, 8]
+            for iy in range(iy0, iy1):
                 dy = y0 + iy + 0.5 - my
                 ix0, ix1 = _row_span(dy, mx, a, b, c, cut, x0, w)
                 if ix0 >= ix1:
                     continue
-                e, f = _row_start(x0 + ix0 + 0.5 - mx, dy, a, b, c, o)
+                e, f = _row_start(x0 + ix0 + 0.5 - mx, dy, a, b, c, o, ix1 - ix0)
                 for ix in range(ix0, ix1):
                     p = iy * w + ix
                     raw = e

@@ -1,4 +1,6 @@
-"""Pick the rasteriser for a device: gsplat's CUDA kernels where they work, ours elsewhere."""
+"""Pick the rasteriser for a device: gsplat's CUDA kernels where they work; on the CPU our tile
+rasteriser with numba-compiled compositing (`fast`) where numba works, else the pure-PyTorch one
+(`tiles`, also what MPS and other devices get)."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ from typing import Callable, Union
 
 import torch
 
+from mvsa_splat.raster import fast
 from mvsa_splat.raster.tiles import rasterization as cpu_rasterization
 
 _LOG = logging.getLogger(__name__)
@@ -40,12 +43,15 @@ def gsplat_cuda_works(device_index: int = 0) -> bool:
 
 
 def get_rasterization(device: Union[str, torch.device]) -> Callable:
-    """`gsplat.rasterization` on a CUDA device whose gsplat backend works, else
-    `mvsa_splat.raster.tiles.rasterization` (same signature; pass `packed=False` to get the same
-    `meta` layout from both)."""
+    """`gsplat.rasterization` on a CUDA device whose gsplat backend works; on the CPU
+    `mvsa_splat.raster.fast.rasterization` when its kernels compile here (`fast.available()`);
+    else `mvsa_splat.raster.tiles.rasterization`. All three have one signature; pass
+    `packed=False` to get the same `meta` layout from all."""
     device = torch.device(device)
     if device.type == "cuda" and gsplat_cuda_works(device.index or 0):
         import gsplat
 
         return gsplat.rasterization
+    if device.type == "cpu" and fast.available():
+        return fast.rasterization
     return cpu_rasterization
