@@ -143,8 +143,6 @@ def check_maps(maps, capture: Capture, data: Path, stems: list[str] | None = Non
 
     A view is usable when the index lists it as done with the index's settings and its depth,
     normal and confidence are complete, finite and at the image's size."""
-    from mvsa_splat.precompute.maps_folder import IndexFileError
-
     data = Path(data)
     default_root = (data.parent if data.suffix == ".json" else data) / "mvsa"
     frames = {frame.stem: frame for frame in capture.frames}
@@ -152,7 +150,7 @@ def check_maps(maps, capture: Capture, data: Path, stems: list[str] | None = Non
     check = MapsCheck(views=len(wanted), folder=str(maps.root))
     try:
         index = maps.read_index()
-    except IndexFileError as err:
+    except ValueError as err:  # the maps folder's IndexFileError (captures cannot import precompute)
         check.foreign = f"{err}"
         return check
     full = recompute_command(data, maps.root, None, None, default_root)

@@ -14,9 +14,11 @@ from mvsa_splat.precompute import maps_folder as pio
 SIZE_MULTIPLE = 32
 
 
-def _error(message: str) -> Exception:
-    from mvsa_splat.precompute.run import PrecomputeInputError  # run imports this module
+class PrecomputeInputError(ValueError):
+    """Bad input to the precompute (the message says what and how to fix it)."""
 
+
+def _error(message: str) -> Exception:
     return PrecomputeInputError(message)
 
 

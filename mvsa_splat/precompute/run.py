@@ -40,17 +40,14 @@ from mvsa_splat.precompute.confidence import ConsistencyThresholds
 from mvsa_splat.precompute.feature_cache import FeatureCache
 from mvsa_splat.precompute.estimator import MissingCheckpointError, frame_stem
 from mvsa_splat.precompute.phases import phase_depth, phase_confidence
-from mvsa_splat.precompute.preflight import check_device, check_option_ranges, check_output_writable, writer_lock
+from mvsa_splat.precompute.preflight import (PrecomputeInputError, check_device, check_option_ranges,
+                                             check_output_writable, writer_lock)
 
 PIPELINE_VERSION = "mvsa-precompute/1"
 SIZE_MULTIPLE = 32
 DEFAULT_RESOLUTION = {"mvsa": "640x480", "planesweep": "320x240", "classical": "320x240"}
 ASPECT_RULE = ("H a multiple of 32, W the multiple of 32 nearest to H x capture aspect, the largest such "
                "size within the pixel budget")
-
-
-class PrecomputeInputError(ValueError):
-    """Bad input to the precompute (the message says what and how to fix it)."""
 
 
 class SettingsChangedError(PrecomputeInputError):
