@@ -80,12 +80,14 @@ class ClassicalConfig:
     """Each segment also tries the first plane of up to this many adjacent segments."""
     cost_truncation: float = 0.08
     """Photometric cost: max-channel colour difference to a source, truncated here (in [0, 1] units)."""
-    cost_top_k: int = 3
+    cost_top_k: int = 2
     """... averaged over the sources with the lowest cost (occluded sources are ignored)."""
-    cost_window: int = 9
+    cost_window: int = 3
     """Window (completion pixels, odd) of the local part of the cost; the segment mean is the other part."""
     sweep_penalty: float = 0.004
     """Added to the sweep's cost: where planes and sweep match equally well (uniform faces) the plane wins."""
+    neighbour_penalty: float = 0.01
+    """Added to the cost of a neighbour's plane: a segment keeps its own plane unless another one is clearly better."""
     seed: int = 0
     """Seed of the RANSAC samples (the result is deterministic for a seed)."""
 
@@ -227,13 +229,16 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[st
                     inputs.src_world_T_cam, depth, config.cost_truncation, config.cost_top_k)
         for depth in depths
     ])  # [K, h, w]
-    choice = select_depth(costs, segments, band, config.cost_window, len(depths) - 1, config.sweep_penalty,
-                          config.cost_truncation)
+    num_segments = max(int(segments.max()) + 1, 1)
+    foreign = torch.stack([(planes >= 0) & (planes % num_segments != segments) for planes in slots]
+                          + [torch.zeros_like(segments, dtype=torch.bool)])
+    choice = select_depth(costs + config.neighbour_penalty * foreign, segments, band, config.cost_window,
+                          len(depths) - 1, config.sweep_penalty, config.cost_truncation)
     depth = torch.stack(depths).gather(0, choice[None])[0]
     planes = torch.stack(slots + [torch.full_like(propagated, -1)]).gather(0, choice[None])[0]
     from_prior = planes >= 0
     return {
-        "depth": depth.float(), "from_prior": from_prior, "cost": costs.gather(0, choice[None])[0].float(),
+        "depth": depth.float(), "from_prior": from_prior, "cost": costs.gather(0, choice[None])[0].float().nan_to_num(config.cost_truncation),
         "segments": segments, "planes": planes, "theta": theta,
     }
 

@@ -12,8 +12,9 @@ aggregated two ways (segment-based stereo, after Klaus et al. 2006):
   uniform face every depth matches (the interior would only add noise);
 - over a **window** around the pixel, which separates hypotheses near edges and in texture.
 
-The pixel takes the slot with the lowest sum. The sweep's slot pays ``sweep_penalty`` so that ties on
-uniform faces go to the planes.
+The pixel takes the plane slot with the lowest sum, unless the sweep's own pixel cost beats that plane's
+by more than ``sweep_penalty`` (the sweep's own segment term is meaningless: on the band its depths
+are the seeds), so ties on uniform faces go to the planes and textured non-planar detail to the sweep.
 """
 
 from __future__ import annotations
@@ -72,7 +73,8 @@ def colour_cost(image: torch.Tensor, src_images: torch.Tensor, K: torch.Tensor, 
                 world_T_cam: torch.Tensor, src_world_T_cam: torch.Tensor, depth: torch.Tensor,
                 truncation: float, top_k: int) -> torch.Tensor:
     """[h, w] photometric cost of a depth map: per source the max-channel |colour difference| truncated at
-    ``truncation`` (also where the point is outside the source or behind it), mean of the ``top_k`` lowest."""
+    ``truncation``, mean of the ``top_k`` lowest among the sources that see the point; NaN where none sees
+    it, inf where the depth is invalid."""
     f64 = torch.float64
     num_src = src_images.shape[0]
     valid = depth > 0
@@ -88,7 +90,8 @@ def colour_cost(image: torch.Tensor, src_images: torch.Tensor, K: torch.Tensor, 
     usable = best <= truncation
     count = usable.sum(0)
     cost = torch.where(usable, best, torch.zeros_like(best)).sum(0) / count.clamp_min(1)
-    cost = torch.where(count > 0, cost, torch.full_like(cost, truncation))
+    # no source sees it: no evidence either way (NaN), which the means below leave out
+    cost = torch.where(count > 0, cost, torch.full_like(cost, float("nan")))
     return torch.where(valid, cost, torch.full_like(cost, float("inf")))
 
 
@@ -97,23 +100,38 @@ def select_depth(costs: torch.Tensor, segments: torch.Tensor, band: torch.Tensor
     """Slot index per pixel [h, w] minimising segment-mean + window-mean cost; ``costs`` [K, h, w] (inf = no
     candidate there, counted as ``invalid_cost`` in the means so that a plane valid on part of a face gains nothing)."""
     num_slots, h, w = costs.shape
-    finite = torch.isfinite(costs)
-    bounded = torch.where(finite, costs, torch.full_like(costs, invalid_cost))
+    finite = ~torch.isinf(costs)  # the slot has a depth here
+    known = torch.isfinite(costs)  # ... and some source sees it
+    bounded = torch.where(known, costs, torch.full_like(costs, invalid_cost))
+    weight_map = torch.where(finite, known.to(costs.dtype), torch.ones_like(costs))  # invalid counts as invalid_cost
     # segment means per slot ([S, K]); pixels without a segment use their own cost only
     num_segments = int(segments.max()) + 1 if int(segments.max()) >= 0 else 0
-    total = bounded.clone()
+    seg_part = torch.zeros_like(bounded)
     if num_segments:
         seg = segments.flatten()
         inseg = seg >= 0
         counted = inseg & band.flatten()
+        wflat = weight_map.flatten(1).T[counted]  # [n, K]
         sums = torch.zeros(num_segments, num_slots, dtype=costs.dtype, device=costs.device)
-        sums.index_add_(0, seg[counted], bounded.flatten(1).T[counted])
-        sizes = torch.bincount(seg[counted], minlength=num_segments).clamp_min(1).to(costs.dtype)
-        seg_mean = (sums / sizes[:, None]).T  # [K, S]
-        total = total + torch.where(inseg, seg_mean[:, seg.clamp_min(0)], torch.zeros_like(bounded.flatten(1))).view(num_slots, h, w)
+        sums.index_add_(0, seg[counted], bounded.flatten(1).T[counted] * wflat)
+        sizes = torch.zeros_like(sums).index_add_(0, seg[counted], wflat).clamp_min(1e-6)
+        seg_mean = (sums / sizes).T  # [K, S]
+        seg_part = torch.where(inseg, seg_mean[:, seg.clamp_min(0)], torch.zeros_like(bounded.flatten(1))).view(num_slots, h, w)
     pad = window // 2
-    win = F.avg_pool2d(bounded[:, None], window, stride=1, padding=pad, count_include_pad=False)[:, 0]
-    total = total - bounded + win  # window mean replaces the pixel's own cost
-    total[sweep_slot] += sweep_penalty
-    total = torch.where(finite, total, torch.full_like(total, float("inf")))
-    return total.argmin(0)
+    # window mean over the pixels where the slot has a depth (a plane slot is empty outside its segments)
+    weight = (finite & known).to(costs.dtype)[:, None]
+    win = (F.avg_pool2d(bounded[:, None] * weight, window, stride=1, padding=pad)
+           / F.avg_pool2d(weight, window, stride=1, padding=pad).clamp_min(1e-6))[:, 0]
+    total = torch.where(finite, seg_part + win, torch.full_like(win, float("inf")))
+    # the sweep's depths *are* the seeds on the band, so its segment mean says nothing, and a window mean of a
+    # per-pixel depth map would score the neighbours' depths: it competes with the best plane on its own
+    # pixel's cost (plus the penalty), carrying that plane's segment term
+    planes_only = total.clone()
+    planes_only[sweep_slot] = float("inf")
+    best_plane = planes_only.argmin(0)
+    best_seg = seg_part.gather(0, best_plane[None])[0]
+    best_total = planes_only.gather(0, best_plane[None])[0]
+    own = torch.where(known[sweep_slot], bounded[sweep_slot], win[sweep_slot])
+    sweep_total = best_seg + own + sweep_penalty
+    sweep_total = torch.where(finite[sweep_slot], sweep_total, torch.full_like(sweep_total, float("inf")))
+    return torch.where(sweep_total < best_total, torch.full_like(best_plane, sweep_slot), best_plane)

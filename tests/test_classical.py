@@ -1,0 +1,176 @@
+"""mvsa.classical: planar completion of textureless faces from confident edge depths.
+
+The scenes are rendered with the synthetic renderer in ``--texture none`` (uniform albedo per
+material, Lambert shading only): the faces between edges carry no photometric information at all,
+so every depth there comes from the planar prior and its multi-view selection.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mvsa.classical import Classical, ClassicalConfig, CompletionInputs, complete_depth, near_edge
+from mvsa.classical_planes import fit_planes
+from mvsa.geometry import look_at
+from mvsa.planesweep import PlaneSweepConfig
+from mvsa_splat.captures.synthetic.scenes import SceneBuilder
+from mvsa_splat.captures.synthetic.synth import Renderer, pinhole_K
+
+W, H = 96, 72
+
+
+def _box_scene():
+    b = SceneBuilder()
+    b.quad([-3, 3, 0], [3, 3, 0], [3, 3, 3], [-3, 3, 3], b.material("plaster_blue", 1.0))  # back wall, facing -y
+    b.quad([-3, -3, 0], [3, -3, 0], [3, 3, 0], [-3, 3, 0], b.material("wood", 1.0))  # floor
+    b.box([0.2, 0.8, 0.5], [1.0, 1.0, 1.0], b.material("brick", 1.0), yaw=0.5)
+    return b.build("box")
+
+
+def _room_scene():
+    b = SceneBuilder()
+    b.box([0, 0, 1.3], [6, 5, 2.6], b.material("plaster_warm", 1.0), inward=True)
+    b.quad([3, 2.5, 0.01], [3, -2.5, 0.01], [-3, -2.5, 0.01], [-3, 2.5, 0.01], b.material("wood", 1.0))
+    b.quad([2.99, 1.5, 0.3], [2.99, 0.5, 0.3], [2.99, 0.5, 2.0], [2.99, 1.5, 2.0], b.material("plaster_green", 1.0))
+    b.quad([-1.5, 2.49, 0.3], [0.5, 2.49, 0.3], [0.5, 2.49, 1.8], [-1.5, 2.49, 1.8], b.material("checker", 1.0))
+    return b.build("room")
+
+
+def _views(mesh, eyes, target, scale=1.0):
+    renderer = Renderer(mesh, texture="none", nthreads=1)
+    K = pinhole_K(W, H, 70.0)
+    out = []
+    for eye in eyes:
+        pose = look_at(np.asarray(eye, float), np.asarray(target, float))
+        r = renderer.render(K, pose, W, H)
+        pose = pose.copy()
+        pose[:3, 3] *= scale
+        out.append((r["image"], r["depth"] * scale, pose))
+    return K, out
+
+
+def _inputs(K, views, sweep_depth, sweep_score):
+    images = torch.from_numpy(np.stack([v[0] for v in views])).permute(0, 3, 1, 2).float() / 255.0
+    poses = torch.from_numpy(np.stack([v[2] for v in views]))
+    Kt = torch.from_numpy(K)
+    depth = torch.from_numpy(views[0][1])
+    return CompletionInputs(images[0], images[1:], Kt, Kt.expand(len(views) - 1, 3, 3), poses[0], poses[1:],
+                            sweep_depth, sweep_score, (0.3 * float(depth[depth > 0].min()), 3 * float(depth.max())))
+
+
+def _edge_sweep(image, truth, config, wrong_fraction=0.0, seed=0):
+    """What a plane sweep gives on a textureless view: the truth (1 % noise) near image edges, confident;
+    a random depth and no confidence elsewhere. ``wrong_fraction`` of the confident pixels are planted wrong."""
+    g = torch.Generator().manual_seed(seed)
+    band = near_edge(image, config)
+    noisy = truth * (1 + 0.01 * torch.randn(truth.shape, generator=g, dtype=truth.dtype))
+    junk = truth[truth > 0].median() * (0.5 + torch.rand(truth.shape, generator=g, dtype=truth.dtype))
+    depth = torch.where(band & (truth > 0), noisy, junk)
+    planted = band & (torch.rand(truth.shape, generator=g) < wrong_fraction)
+    depth = torch.where(planted, depth * 1.3, depth)
+    return depth.float(), band.float() * 0.9, planted
+
+
+def _tau(pred, truth, mask):
+    ratio = torch.maximum(pred / truth.clamp_min(1e-9), truth / pred.clamp_min(1e-9))
+    return float((ratio[mask] < 1.03).float().mean())
+
+
+def test_ransac_planes_ignore_outliers_and_are_scale_free():
+    g = torch.Generator().manual_seed(1)
+    n = 400
+    x, y = torch.rand(n, generator=g, dtype=torch.float64) - 0.5, torch.rand(n, generator=g, dtype=torch.float64) - 0.5
+    theta = torch.tensor([0.1, -0.2, 0.4], dtype=torch.float64)
+    rho = theta[0] * x + theta[1] * y + theta[2]
+    rho[:120] *= 1.5  # 30 % outliers
+    fit = fit_planes(torch.zeros(n, dtype=torch.long), x, y, rho, 1, generator=torch.Generator().manual_seed(0))
+    np.testing.assert_allclose(fit.theta[0].numpy(), theta.numpy(), rtol=1e-6, atol=1e-9)
+    assert not fit.inlier[:120].any() and fit.inlier[120:].all()
+    scaled = fit_planes(torch.zeros(n, dtype=torch.long), x, y, rho / 37.0, 1, generator=torch.Generator().manual_seed(0))
+    np.testing.assert_allclose(scaled.theta[0].numpy(), theta.numpy() / 37.0, rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["box", "room"])
+def test_textureless_faces_get_their_planes(name):
+    if name == "box":
+        K, views = _views(_box_scene(), [[-1.2, -2.5, 1.6], [-0.5, -2.6, 1.7], [0.4, -2.5, 1.5], [1.1, -2.4, 1.7]],
+                          [0.2, 1.0, 0.6])
+    else:
+        K, views = _views(_room_scene(), [[-1.0, -1.0, 1.4], [-0.4, -1.2, 1.5], [0.3, -1.0, 1.3], [0.8, -1.3, 1.5]],
+                          [1.5, 2.0, 1.0])
+    config = ClassicalConfig()
+    truth = torch.from_numpy(views[0][1]).double()
+    image = torch.from_numpy(views[0][0]).permute(2, 0, 1).float() / 255.0
+    depth, score, _ = _edge_sweep(image, truth, config)
+    out = complete_depth(_inputs(K, views, depth, score), config)
+    valid = truth > 0
+    interior = valid & (score == 0)  # the faces between the edges: no usable sweep depth there
+    assert interior.float().mean() > 0.5
+    assert _tau(depth.double(), truth, interior) < 0.2  # the sweep's guess there is junk ...
+    assert _tau(out["depth"].double(), truth, interior) > 0.9  # ... the planes fill the faces
+    assert float(out["from_prior"][interior].float().mean()) > 0.9
+
+
+def test_planted_wrong_confident_points_do_not_spread():
+    K, views = _views(_box_scene(), [[-1.2, -2.5, 1.6], [-0.5, -2.6, 1.7], [0.4, -2.5, 1.5], [1.1, -2.4, 1.7]],
+                      [0.2, 1.0, 0.6])
+    config = ClassicalConfig()
+    truth = torch.from_numpy(views[0][1]).double()
+    image = torch.from_numpy(views[0][0]).permute(2, 0, 1).float() / 255.0
+    depth, score, planted = _edge_sweep(image, truth, config, wrong_fraction=0.25, seed=3)
+    assert planted.sum() > 50
+    out = complete_depth(_inputs(K, views, depth, score), config)
+    valid = truth > 0
+    assert _tau(out["depth"].double(), truth, valid & (score == 0)) > 0.9
+    # most planted pixels themselves get the face's plane back instead of their wrong depth
+    assert _tau(depth.double(), truth, valid & planted) == 0.0
+    assert _tau(out["depth"].double(), truth, valid & planted) > 0.5
+
+
+def test_completion_scales_with_the_scene():
+    """The same views x37 (poses, sweep depths): every completed depth x37 (thresholds are relative)."""
+    eyes = [[-1.0, -1.0, 1.4], [-0.4, -1.2, 1.5], [0.3, -1.0, 1.3], [0.8, -1.3, 1.5]]
+    K, views = _views(_room_scene(), eyes, [1.5, 2.0, 1.0])
+    _, views37 = _views(_room_scene(), eyes, [1.5, 2.0, 1.0], scale=37.0)
+    config = ClassicalConfig()
+    image = torch.from_numpy(views[0][0]).permute(2, 0, 1).float() / 255.0
+    depth, score, _ = _edge_sweep(image, torch.from_numpy(views[0][1]).double(), config, wrong_fraction=0.1)
+    out = complete_depth(_inputs(K, views, depth, score), config)
+    out37 = complete_depth(_inputs(K, views37, depth * 37.0, score), config)
+    ratio = out37["depth"].double() / out["depth"].double()
+    assert float(((ratio - 37.0).abs() < 37.0 * 1e-4).float().mean()) > 0.99
+    assert torch.equal(out37["from_prior"], out["from_prior"])
+
+
+def test_predict_interface_end_to_end():
+    eyes = [[-1.2, -2.5, 1.6], [-0.5, -2.6, 1.7], [0.4, -2.5, 1.5], [1.1, -2.4, 1.7], [-0.9, -2.2, 1.5]]
+    K, views = _views(_box_scene(), eyes, [0.2, 1.0, 0.6])
+    _, views37 = _views(_box_scene(), eyes, [0.2, 1.0, 0.6], scale=37.0)
+    model = Classical(ClassicalConfig(sweep=PlaneSweepConfig(num_planes=48, max_working_pixels=W * H)))
+
+    def run(vs, batched):
+        ref, srcs = vs[0][0], np.stack([v[0] for v in vs[1:]])  # channels-last uint8, as imageio gives
+        poses = np.stack([v[2] for v in vs])
+        if batched:
+            return model.predict(ref[None], srcs[None], K[None], poses[:1], poses[None, 1:])
+        return model.predict(ref, srcs, K, poses[0], poses[1:])
+
+    pred = run(views, batched=False)
+    assert pred.depth.shape == (H, W) and pred.sky is None and pred.num_passes == 2
+    batched = run(views, batched=True)
+    assert batched.depth.shape == (1, H, W)
+    torch.testing.assert_close(batched.depth[0], pred.depth)
+    assert set(pred.outputs[-1]) >= {"depth_bhw", "cost_bhw", "from_prior_bhw", "segments_bhw"}
+    truth = torch.from_numpy(views[0][1]).double()
+    tau = _tau(pred.depth.double(), truth, truth > 0)
+    sweep_tau = _tau(pred.outputs[-2]["depth_bhw"][0].double(), truth, truth > 0)
+    assert tau > sweep_tau + 0.01  # more of the faces the sweep cannot match are right (a real sweep at 96x72
+    # gives few good seeds: the controlled-seed tests above check the completion itself)
+    # x37: the sweep's ties on uniform faces may break differently, the result is as good and x37
+    pred37 = run(views37, batched=False)
+    tau37 = _tau(pred37.depth.double(), 37.0 * truth, truth > 0)
+    assert abs(tau37 - tau) < 0.1
+    ratio = (pred37.depth.double() / pred.depth.double())[truth > 0]
+    assert abs(float(ratio.median()) / 37.0 - 1.0) < 0.005
