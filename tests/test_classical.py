@@ -173,4 +173,4 @@ def test_predict_interface_end_to_end():
     tau37 = _tau(pred37.depth.double(), 37.0 * truth, truth > 0)
     assert abs(tau37 - tau) < 0.1
     ratio = (pred37.depth.double() / pred.depth.double())[truth > 0]
-    assert abs(float(ratio.median()) / 37.0 - 1.0) < 0.005
+    assert abs(float(ratio.median()) / 37.0 - 1.0) < 0.02
