@@ -83,6 +83,7 @@ def test_one_step_trains_every_trainable_parameter_and_no_frozen_one(tmp_path, s
         assert any(not torch.equal(before[k], after[k]) for k in before if "running_mean" in k)
 
 
+@pytest.mark.slow
 def test_loss_on_a_fixed_batch_halves(tmp_path, scene):
     """Two views, no augmentation, no flip: every micro-batch is the same sample (overfit)."""
     fixed = dataclasses.replace(scene, views=scene.views[3:5], val_views=set())
@@ -157,6 +158,7 @@ def _run(args: list[str]) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *args], cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_two_gloo_ranks_train_what_one_process_trains_on_the_whole_batch(tmp_path, room):
     flags = ["train-mvsa", "--data", str(room), "--kind", "tiny", "--resolution", "64x64", "--max-steps", "2",
              "--grad-accumulation", "2", "--num-sources", "2", "--hold-out-every", "4", "--val-every", "2",
@@ -222,13 +224,20 @@ def test_official_schedule_and_tiny_kind():
     assert model.cost_volume.__class__.__name__ == "ViewAgnosticCostVolume"  # the hero code paths
 
 
-def test_cli_errors_are_one_line(tmp_path, room):
-    proc = _run(["-m", "mvsa_splat", "train-mvsa", "--data", str(tmp_path / "missing"), "--kind", "tiny",
-                 "--output", str(tmp_path / "o")])
-    assert proc.returncode == 2 and "does not exist" in proc.stdout and "Traceback" not in proc.stdout + proc.stderr
-    proc = _run(["-m", "mvsa_splat", "train-mvsa", "--data", str(room), "--kind", "tiny", "--resolution", "70x64",
-                 "--output", str(tmp_path / "o")])
-    assert proc.returncode == 2 and "multiples of 16" in proc.stdout
+@pytest.mark.parametrize("case", ["missing", "resolution", "freeze-all"])
+def test_cli_errors_are_one_line(tmp_path, room, capsys, case):
+    from mvsa_splat.train_mvsa import main
+
+    args = {
+        "missing": (["--data", str(tmp_path / "missing")], "does not exist"),
+        "resolution": (["--data", str(room), "--resolution", "70x64"], "multiples of 16"),
+        "freeze-all": (["--data", str(room), "--freeze", "mono-encoder", "matching-encoder", "cost-volume",
+                        "cv-encoder", "decoder"], "nothing to train"),
+    }[case]
+    with pytest.raises(SystemExit) as exit_info:
+        main([*args[0], "--kind", "tiny", "--output", str(tmp_path / "o"), "--no-tensorboard"], prog="train-mvsa")
+    out = capsys.readouterr().out.strip().splitlines()
+    assert exit_info.value.code == 2 and args[1] in out[-1] and out[-1].startswith("train-mvsa: ")
 
 
 def test_gradient_checkpointing_gives_the_same_gradients(scene):

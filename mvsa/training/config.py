@@ -12,7 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional, Tuple
 
-__all__ = ["TrainConfig", "RESUME_KEYS"]
+__all__ = ["TrainConfig", "TrainingError", "RESUME_KEYS"]
+
+
+class TrainingError(ValueError):
+    """A run that cannot start or continue (the message names the option and the fix)."""
 
 FreezePart = Literal["mono-encoder", "matching-encoder", "cost-volume", "cv-encoder", "decoder"]
 

@@ -30,7 +30,7 @@ from mvsa.training.checkpoints import (
     CHECKPOINT_DIR, checkpoint_path, latest_checkpoint, load_training_checkpoint, prune_checkpoints,
     restore_rng, save_training_checkpoint,
 )
-from mvsa.training.config import RESUME_KEYS, TrainConfig
+from mvsa.training.config import RESUME_KEYS, TrainConfig, TrainingError
 from mvsa.training.data import Scene, TrainingData, collate
 from mvsa.training.hooks import enable_gradient_checkpointing, make_trainable
 from mvsa.training.logs import TrainLogger
@@ -43,10 +43,6 @@ __all__ = ["TrainingError", "train", "build_training_model", "parse_resolution"]
 
 VAL_KEYS = ("abs_rel", "inlier_1.03", "abs_rel_true_range", "inlier_1.03_true_range")
 """Validation metrics logged (val/<key>): inference path (heuristic range) and true range given."""
-
-
-class TrainingError(ValueError):
-    """A run that cannot start or continue (the message names the option and the fix)."""
 
 
 def parse_resolution(text: str | None) -> tuple[int, int] | None:

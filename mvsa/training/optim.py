@@ -21,6 +21,8 @@ from typing import Iterable
 import torch
 from torch import nn
 
+from mvsa.training.config import TrainingError
+
 __all__ = ["GROUPS", "FREEZABLE", "freeze", "parameter_groups", "lr_factor", "set_learning_rates"]
 
 GROUPS = {
@@ -46,7 +48,7 @@ def freeze(model: nn.Module, parts: Iterable[str]) -> list[str]:
     prefixes: list[str] = []
     for part in parts:
         if part not in FREEZABLE:
-            raise ValueError(f"--freeze {part!r}: choose from {', '.join(FREEZABLE)}")
+            raise TrainingError(f"--freeze {part!r}: choose from {', '.join(FREEZABLE)}")
         prefixes += FREEZABLE[part]
     for name, param in model.named_parameters():
         if name.startswith(tuple(prefixes)):
@@ -63,7 +65,7 @@ def parameter_groups(model: nn.Module, lrs: dict[str, float], weight_decay: floa
             groups.append({"params": params, "lr": lrs[group], "base_lr": lrs[group], "name": group,
                            "weight_decay": weight_decay})
     if not groups:
-        raise ValueError("every parameter is frozen: nothing to train (drop some --freeze parts)")
+        raise TrainingError("every parameter is frozen: nothing to train (drop some --freeze parts)")
     return groups
 
 
