@@ -25,11 +25,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 
-from mvsa.camera import camera_rays, resize_intrinsics
+from mvsa.camera import resize_intrinsics
 from mvsa.config import MVSAInputError
 from mvsa.depth_range import depth_planes, heuristic_depth_range, refine_depth_range
 from mvsa.inputs import images_channels_first
@@ -55,8 +56,9 @@ class PlaneSweepConfig:
     """Side of the square NCC window on the working grid (odd)."""
     top_k: int = 3
     """Average of the ``top_k`` best source NCCs per pixel and plane (robust to occlusion)."""
-    plane_chunk: int = 16
-    """Planes evaluated at once (bounds memory: ``plane_chunk * sources * working pixels`` floats)."""
+    backend: Literal["auto", "numba", "torch"] = "auto"
+    """auto: the fused numba kernel (mvsa.planesweep_fused) where numba is installed, else PyTorch, one
+    plane at a time (a few [sources, h, w] buffers); both give the same scores to float32 rounding."""
     variance_eps: float = 1e-4
     """Floor on patch intensity variance (intensities in [0, 1]); flat patches give NCC ~ 0."""
 
@@ -153,15 +155,16 @@ class PlaneSweep:
         self,
         ref_grey: torch.Tensor,  # [B, 1, h, w]
         src_grey: torch.Tensor,  # [B, M, 1, h, w]
-        rays: torch.Tensor,  # [B, h, w, 3] invK @ pixel, float64
-        src_KR_t: tuple[torch.Tensor, torch.Tensor],  # [B, M, 3, 3], [B, M, 3]
+        K_w: torch.Tensor,  # [B, 3, 3] reference intrinsics on the working grid, float64
+        src_KR_t: tuple[torch.Tensor, torch.Tensor],  # [B, M, 3, 3], [B, M, 3], float64
         planes: torch.Tensor,  # [B, D]
     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Aggregated NCC of every plane, one plane at a time: the buffers are a few [M, h, w] arrays
+        reused for every plane (a chunk of planes at once cost GBs of fresh pages per chunk)."""
         cfg = self.config
         batch, num_src = src_grey.shape[:2]
         height, width = ref_grey.shape[-2:]
         num_planes = planes.shape[1]
-        KR, Kt = (x.float() for x in src_KR_t)
         top_k = min(cfg.top_k, num_src)
         size = cfg.patch_size
 
@@ -170,37 +173,73 @@ class PlaneSweep:
         mean_r = _box_sum(ref_grey, size)[:, 0] / count  # [B, h, w]
         var_r = (_box_sum(ref_grey * ref_grey, size)[:, 0] / count - mean_r**2).clamp_min(0)
         var_r = var_r + cfg.variance_eps
-        scale = torch.tensor([2.0 / width, 2.0 / height])
+        inv_count = 1.0 / count
 
         scores = torch.empty(batch, num_planes, height, width)
+        kernel = _fused_kernel() if cfg.backend != "torch" else None
+        if cfg.backend == "numba" and kernel is None:
+            raise PlaneSweepInputError("backend='numba' but numba is not installed or its kernel does not compile here")
+        if kernel is not None:
+            for b in range(batch):
+                cols, rows, _, _ = _plane_warps(K_w[b], src_KR_t[0][b], src_KR_t[1][b], planes[b], height, width,
+                                                grid_units=False)
+                kernel(src_grey[b, :, 0].contiguous().numpy(), ref_grey[b, 0].contiguous().numpy(),
+                       mean_r[b].double().numpy(), var_r[b].double().numpy(), inv_count.double().numpy(),
+                       cols.numpy(), rows.numpy(), top_k, size, cfg.variance_eps, _numba_threads(), scores[b].numpy())
+            return self._winner_take_all(scores, planes)
+        buffers = _SweepBuffers(num_src, height, width, top_k)
         for b in range(batch):
-            # K_src R rays: the depth-independent part of the plane-induced mapping, [M, h, w, 3]
-            A = torch.einsum("mij,hwj->mhwi", KR[b], rays[b].float())
-            src = src_grey[b]  # [M, 1, h, w]
-            for start in range(0, num_planes, cfg.plane_chunk):
-                d = planes[b, start : start + cfg.plane_chunk].float()  # [Dc]
-                chunk = d.shape[0]
-                # [M, Dc, h, w, 3] homogeneous source pixels of every plane point
-                p = d.view(1, -1, 1, 1, 1) * A.unsqueeze(1) + Kt[b].view(num_src, 1, 1, 1, 3)
-                z = p[..., 2]
-                in_front = z > 1e-6
-                uv = p[..., :2] / torch.where(in_front, z, torch.ones_like(z)).unsqueeze(-1)
-                u, v = uv[..., 0], uv[..., 1]
-                inside = in_front & (u >= 0) & (u <= width) & (v >= 0) & (v <= height)
-                grid = (uv * scale - 1.0).clamp_(-2.0, 2.0).flatten(1, 2)  # [M, Dc*h, w, 2]
-                warped = F.grid_sample(
-                    src, grid, mode="bilinear", padding_mode="border", align_corners=False
-                ).view(num_src * chunk, 1, height, width)
-                stats = _box_sum(
-                    torch.cat((warped, warped * warped, warped * ref_grey[b]), dim=1), size
-                ) / count  # [M*Dc, 3, h, w]
-                mean_s, mean_ss, mean_rs = stats.unbind(1)
-                var_s = (mean_ss - mean_s * mean_s).clamp_min_(0).add_(cfg.variance_eps)
-                ncc = (mean_rs - mean_s * mean_r[b]).div_(torch.sqrt(var_s.mul_(var_r[b])))
-                ncc = ncc.view(num_src, chunk, height, width).masked_fill_(~inside, -1.0)
-                best = ncc.topk(top_k, dim=0).values if top_k < num_src else ncc
-                scores[b, start : start + chunk] = best.mean(dim=0)
+            cols, rows, in_front, inside = _plane_warps(
+                K_w[b], src_KR_t[0][b], src_KR_t[1][b], planes[b], height, width)
+            src = src_grey[b].contiguous()  # [M, 1, h, w]
+            ref = ref_grey[b, 0]  # [h, w]
+            for d in range(num_planes):
+                ncc = self._plane_ncc(
+                    src, ref, mean_r[b], var_r[b], inv_count, cols[d], rows[d], bool(in_front[d]),
+                    bool(inside[d]), buffers)  # [M, h, w]
+                _mean_top_k(ncc, top_k, scores[b, d], buffers)
         return self._winner_take_all(scores, planes)
+
+    def _plane_ncc(self, src, ref, mean_r, var_r, inv_count, cols, rows, in_front: bool, inside: bool,
+                   buf: "_SweepBuffers") -> torch.Tensor:
+        """NCC [M, h, w] of every source warped by one plane (-1 where the plane point is not seen)."""
+        import cv2
+
+        cfg = self.config
+        height, width = ref.shape
+        # homogeneous source pixels p = (column part) + (row part), [M, h, w] per coordinate
+        p = buf.p
+        torch.add(cols.unsqueeze(-2), rows.unsqueeze(-1), out=p)  # [M, 3, h, w]
+        z = p[:, 2]
+        if not in_front:  # some plane point is behind a source: sample its un-divided p (masked below)
+            behind = z <= 1e-6
+            z.masked_fill_(behind, 1.0)
+        grid = buf.grid  # [M, h, w, 2] in grid_sample units (pixel edges at -1 / +1)
+        torch.div(p[:, 0], z, out=grid[..., 0])
+        torch.div(p[:, 1], z, out=grid[..., 1])
+        grid.sub_(1.0)
+        if not in_front:
+            grid.clamp_(-2.0, 2.0)
+        warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=False)[:, 0]
+        torch.mul(warped, warped, out=buf.products[0])
+        torch.mul(warped, ref, out=buf.products[1])
+        # window sums (zero outside the image, as _box_sum): OpenCV's running sums, [3, M, h, w]
+        sums_np, warped_np, products_np = buf.sums.numpy(), warped.numpy(), buf.products.numpy()
+        for m in range(warped.shape[0]):
+            for src_np, dst_np in ((warped_np[m], sums_np[0, m]), (products_np[0, m], sums_np[1, m]),
+                                   (products_np[1, m], sums_np[2, m])):
+                cv2.boxFilter(src_np, -1, (cfg.patch_size, cfg.patch_size), dst=dst_np, normalize=False,
+                              borderType=cv2.BORDER_CONSTANT)
+        mean_s, var_s, ncc = buf.sums.unbind(0)
+        mean_s.mul_(inv_count)
+        var_s.mul_(inv_count).addcmul_(mean_s, mean_s, value=-1.0).clamp_min_(0).add_(cfg.variance_eps)
+        ncc.mul_(inv_count).addcmul_(mean_s, mean_r, value=-1.0).div_(var_s.mul_(var_r).sqrt_())
+        if not inside:
+            outside = torch.gt(grid.abs_().amax(-1), 1.0, out=buf.outside)
+            if not in_front:
+                outside |= behind
+            ncc.masked_fill_(outside, -1.0)
+        return ncc
 
     @staticmethod
     def _winner_take_all(
@@ -300,7 +339,6 @@ class PlaneSweep:
         K_w = resize_intrinsics(K, (H, W), (h, w))  # [B, 3, 3]
         src_K_w = resize_intrinsics(src_K, (H, W), (h, w))  # [B, M, 3, 3]
 
-        rays = camera_rays(K_w.double(), h, w)  # [B, h, w, 3], z = 1
         src_T_ref = torch.linalg.inv(src_pose) @ ref_pose.unsqueeze(1)  # [B, M, 4, 4]
         KR = src_K_w @ src_T_ref[..., :3, :3]
         Kt = (src_K_w @ src_T_ref[..., :3, 3:]).squeeze(-1)
@@ -312,7 +350,7 @@ class PlaneSweep:
             if pass_index > 0:
                 min_d, max_d = refine_depth_range(depth_w.unsqueeze(1).double(), min_d, max_d)
             planes = depth_planes(min_d, max_d, cfg.num_planes)  # [B, D]
-            depth_w, score = self._sweep(ref_grey, src_grey, rays, (KR, Kt), planes)
+            depth_w, score = self._sweep(ref_grey, src_grey, K_w.double(), (KR, Kt), planes)
             depth_ranges.append((min_d.reshape(-1).float(), max_d.reshape(-1).float()))
             outputs.append(
                 {"depth_bhw": depth_w, "score_bhw": score, "depth_planes_bd": planes.float()}
@@ -327,3 +365,113 @@ class PlaneSweep:
         if unbatched:  # as MVSA.predict: unbatched inputs give a [H, W] depth map
             depth = depth[0]
         return MVSAPrediction(depth=depth, sky=None, depth_ranges=depth_ranges, outputs=outputs)
+
+
+class _SweepBuffers:
+    """The per-plane working arrays of one sweep, allocated once and reused for every plane."""
+
+    def __init__(self, num_src: int, height: int, width: int, top_k: int) -> None:
+        self.p = torch.empty(num_src, 3, height, width)  # homogeneous source pixels (scaled x, y; z)
+        self.grid = torch.empty(num_src, height, width, 2)
+        self.products = torch.empty(2, num_src, height, width)  # warped^2, warped * ref
+        self.sums = torch.empty(3, num_src, height, width)  # window sums -> mean, variance, NCC
+        self.outside = torch.empty(num_src, height, width, dtype=torch.bool)
+        self.tops = [torch.empty(height, width) for _ in range(top_k)]
+        self.spare = torch.empty(height, width)
+
+
+def _plane_warps(
+    K_w: torch.Tensor,  # [3, 3] reference intrinsics on the working grid (+0.5 centres), float64
+    KR: torch.Tensor,  # [M, 3, 3] K_src R (source from reference), float64
+    Kt: torch.Tensor,  # [M, 3] K_src t, float64
+    planes: torch.Tensor,  # [D]
+    height: int,
+    width: int,
+    grid_units: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The plane-induced mapping p_src ~ K_src (d R ray + t) of every plane and source, split into a
+    column part [D, M, 3, w] and a row part [D, M, 3, h] (float32) whose sum at (row, column) is the
+    homogeneous source pixel, x and y scaled by 2/w, 2/h so that x/z - 1, y/z - 1 are grid_sample
+    coordinates: a ray is affine in the pixel centre (K^-1 [u, v, 1]), so no [h, w] arrays are needed.
+
+    Also, per plane, whether every pixel's plane point is certainly in front of every source
+    (z > 1e-6, checked at the image corners: z is affine in (u, v)) and, if so, whether every pixel
+    certainly lands inside every source (the warp maps the image rectangle onto the quadrilateral
+    of its corners' images), with margins that cover float32 rounding of the per-pixel values.
+    """
+    f64 = torch.float64
+    H = KR.to(f64) @ torch.linalg.inv(K_w.to(f64))  # [M, 3, 3]: p = d H [u, v, 1] + Kt
+    d = planes.to(f64).view(-1, 1, 1, 1)  # [D, 1, 1, 1]
+    scale = torch.tensor([2.0 / width, 2.0 / height, 1.0], dtype=f64).view(1, 1, 3, 1)
+    u = torch.arange(width, dtype=f64) + 0.5  # pixel centres
+    v = torch.arange(height, dtype=f64) + 0.5
+    cols = d * H[None, :, :, 0:1] * u * scale  # [D, M, 3, w]
+    rows = (d * (H[None, :, :, 1:2] * v + H[None, :, :, 2:3]) + Kt.to(f64)[None, :, :, None]) * scale  # [D, M, 3, h]
+
+    corners = cols[..., [0, -1, 0, -1]] + rows[..., [0, 0, -1, -1]]  # [D, M, 3, 4]
+    magnitude = cols.abs().amax(-1) + rows.abs().amax(-1)  # [D, M, 3]: bounds the rounding of a sum
+    z = corners[:, :, 2]  # [D, M, 4]
+    in_front = (z > 1e-6 + 1e-5 * magnitude[:, :, 2:3]).flatten(1).all(1)  # [D]
+    safe_z = torch.where(z > 0, z, torch.ones_like(z))
+    g = corners[:, :, :2] / safe_z[:, :, None] - 1.0  # [D, M, 2, 4]
+    margin = 1e-4 + 1e-5 * (magnitude[:, :, :2] / safe_z.amin(-1, keepdim=True)).unsqueeze(-1)
+    inside = in_front & (g.abs() + margin < 1.0).flatten(1).all(1)
+    if not grid_units:  # pixel units, float64, for the fused kernel
+        unscale = 1.0 / scale[:, :, :, 0, None]
+        return (cols * unscale).contiguous(), (rows * unscale).contiguous(), in_front, inside
+    return cols.float().contiguous(), rows.float().contiguous(), in_front, inside
+
+
+_FUSED: list = []
+
+
+def _numba_threads() -> int:
+    """As many numba threads as torch uses (set_num_threads / OMP_NUM_THREADS), at most numba's pool."""
+    import numba
+
+    threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(threads)
+    return threads
+
+
+def _fused_kernel():
+    """The numba kernel (mvsa.planesweep_fused) when numba imports and compiles here, else None."""
+    if not _FUSED:
+        try:
+            import numpy as np
+
+            from mvsa.planesweep_fused import sweep_scores
+
+            ones = np.ones((8, 8))  # compiles (or loads the cache) once, here
+            sweep_scores(np.zeros((1, 8, 8), np.float32), np.zeros((8, 8), np.float32), ones, ones, ones,
+                         np.ones((1, 1, 3, 8)), np.ones((1, 1, 3, 8)), 1, 3, 1e-4, 1, np.empty((1, 8, 8), np.float32))
+        except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch path
+            sweep_scores = None
+        _FUSED.append(sweep_scores)
+    return _FUSED[0]
+
+
+def _mean_top_k(ncc: torch.Tensor, top_k: int, out: torch.Tensor, buf: _SweepBuffers) -> None:
+    """Mean over the ``top_k`` largest of ``ncc`` [M, h, w] along M, into ``out`` [h, w].
+
+    An insertion network of max/min on [h, w] slices (2 top_k - 1 ops per source) instead of
+    ``topk``, which is several times slower on CPU for these shapes; ``ncc`` is overwritten.
+    """
+    num_src = ncc.shape[0]
+    if top_k >= num_src:
+        torch.mean(ncc, dim=0, out=out)
+        return
+    tops = buf.tops
+    for t in tops:
+        t.fill_(-math.inf)
+    for m in range(num_src):
+        x = ncc[m]
+        for j in range(top_k - 1):
+            torch.maximum(tops[j], x, out=buf.spare)
+            torch.minimum(tops[j], x, out=x)  # what falls to the next level
+            tops[j], buf.spare = buf.spare, tops[j]
+        torch.maximum(tops[-1], x, out=tops[-1])
+    out.copy_(tops[0])
+    for t in tops[1:]:
+        out.add_(t)
+    out.div_(top_k)

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import torch
 
-from mvsa.geometry import geometric_consistency, reproject_depth
 
 
 @dataclass(frozen=True)
@@ -40,29 +39,59 @@ def consistency_counts(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per reference pixel: number of agreeing sources and number of considered sources, ``[H, W]`` each.
 
-    Computed in float64 so that large (COLMAP-scale) coordinates cost no precision.
+    The check of ``mvsa.geometry.geometric_consistency`` (nearest source pixel, lifted from its centre
+    and brought back) on the valid reference pixels only, with each camera-to-camera map folded into
+    one 3x3 matrix and a translation (a pixel ray is K^-1 [u, v, 1]): a few passes over the valid
+    pixels per source instead of [H, W, 3] temporaries per step. Computed in float64 so that large
+    (COLMAP-scale) coordinates cost no precision.
     """
     f64 = torch.float64
-    depth = ref_depth.to(f64)[None]  # [1, H, W]
-    ref_K = ref_K.to(f64)[None]
-    ref_pose = ref_world_T_cam.to(f64)[None]
+    height, width = ref_depth.shape
+    depth = ref_depth.to(f64).reshape(-1)
     valid = torch.isfinite(depth) & (depth > 0)
-    agreeing = torch.zeros(depth.shape, dtype=torch.int32)
-    considered = torch.zeros(depth.shape, dtype=torch.int32)
+    pixels = valid.nonzero().squeeze(1)  # [N] flat indices of the checked pixels
+    d = depth[pixels]
+    u = (pixels % width).to(f64) + 0.5  # +0.5 pixel centres
+    v = (pixels // width).to(f64) + 0.5
+    ref_K = ref_K.to(f64)
+    ref_pose = ref_world_T_cam.to(f64)
+    ref_K_inv = torch.linalg.inv(ref_K)
+    agreeing = torch.zeros(d.shape, dtype=torch.int32)
+    considered = torch.zeros(d.shape, dtype=torch.int32)
     for src_depth, src_K, src_pose in zip(src_depths, src_Ks, src_world_T_cams):
-        src_K = src_K.to(f64)[None]
-        src_pose = src_pose.to(f64)[None]
-        uv, z = reproject_depth(depth, ref_K, ref_pose, src_K, src_pose)  # [1, H, W, 2], [1, H, W]
+        src_K = src_K.to(f64)
+        src_T_ref = torch.linalg.inv(src_pose.to(f64)) @ ref_pose  # [4, 4]
         src_h, src_w = src_depth.shape
-        inside = (valid & (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < src_w)
-                  & (uv[..., 1] >= 0) & (uv[..., 1] < src_h))
-        consistent, _, _ = geometric_consistency(
-            depth, ref_K, ref_pose, src_depth.to(f64)[None], src_K, src_pose,
-            relative_depth_threshold=thresholds.rel_depth, pixel_threshold=thresholds.reproj_px,
-        )
-        considered += inside.to(torch.int32)
-        agreeing += (consistent & inside).to(torch.int32)
-    return agreeing[0], considered[0]
+        # source pixel of each reference point: K_s (R K_r^-1 [u, v, 1] d + t)
+        us, vs, zs = _map_pixels(src_K @ src_T_ref[:3, :3] @ ref_K_inv, src_K @ src_T_ref[:3, 3], u, v, d)
+        inside = (zs > 0) & (us >= 0) & (us < src_w) & (vs >= 0) & (vs < src_h)
+        col = us.floor_().clamp_(0, src_w - 1)  # the nearest source pixel (clamped where not inside)
+        row = vs.floor_().clamp_(0, src_h - 1)
+        sampled = torch.take(src_depth.to(f64), (row * src_w + col).long())
+        usable = inside & torch.isfinite(sampled) & (sampled > 0)
+        sampled = torch.where(usable, sampled, torch.ones_like(sampled))
+        # lift the source depth at that pixel's centre and bring it back into the reference
+        ref_T_src = torch.linalg.inv(src_T_ref)
+        ub, vb, zb = _map_pixels(ref_K @ ref_T_src[:3, :3] @ torch.linalg.inv(src_K), ref_K @ ref_T_src[:3, 3],
+                                 col.add_(0.5), row.add_(0.5), sampled)
+        reproj = torch.hypot(ub.sub_(u), vb.sub_(v))
+        rel = zb.sub_(d).abs_().div_(d)
+        considered += inside
+        agreeing += usable & (rel < thresholds.rel_depth) & (reproj < thresholds.reproj_px)
+    full = torch.zeros(2, height * width, dtype=torch.int32)
+    full[0, pixels], full[1, pixels] = agreeing, considered
+    return full[0].view(height, width), full[1].view(height, width)
+
+
+def _map_pixels(M: torch.Tensor, m: torch.Tensor, u: torch.Tensor, v: torch.Tensor, depth: torch.Tensor,
+                eps: float = 1e-8) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(u', v', z') of q = depth M [u, v, 1] + m (K of the target's last row (0, 0, 1), so z' = q_z);
+    |z'| <= eps keeps q_xy undivided, as mvsa.geometry.project. u, v, depth: [N]."""
+    M, m = M.tolist(), m.tolist()
+    q = [(u * M[c][0]).add_(v, alpha=M[c][1]).add_(M[c][2]).mul_(depth).add_(m[c]) for c in range(3)]
+    z = q[2]
+    safe = torch.where(z.abs() > eps, z, torch.ones_like(z))
+    return q[0].div_(safe), q[1].div_(safe), z
 
 
 def consistency_confidence(

@@ -183,16 +183,23 @@ class Estimator:
 
     @torch.inference_mode()
     def predict(self, refs: list[int], sources: list[list[int]], loader: FrameLoader,
-                poses: np.ndarray) -> list[FramePrediction]:
-        """Depth at the model resolution for the reference frames ``refs`` (same number of sources each)."""
-        ref_imgs, ref_Ks, src_imgs, src_Ks = [], [], [], []
-        for ref, srcs in zip(refs, sources):
-            image, K = loader.model_image(ref)
-            ref_imgs.append(image)
-            ref_Ks.append(K)
-            loaded = [loader.model_image(s) for s in srcs]
-            src_imgs.append(torch.stack([img for img, _ in loaded]))
-            src_Ks.append(np.stack([k for _, k in loaded]))
+                poses: np.ndarray, timer=None) -> list[FramePrediction]:
+        """Depth at the model resolution for the reference frames ``refs`` (same number of sources each);
+        ``timer``: a ``phases.PhaseTimes`` that gets the time spent waiting for images and predicting."""
+        timer = timer or (lambda name: contextlib.nullcontext())
+        with timer("load images"):
+            ref_imgs, ref_Ks, src_imgs, src_Ks = [], [], [], []
+            for ref, srcs in zip(refs, sources):
+                image, K = loader.model_image(ref)
+                ref_imgs.append(image)
+                ref_Ks.append(K)
+                loaded = [loader.model_image(s) for s in srcs]
+                src_imgs.append(torch.stack([img for img, _ in loaded]))
+                src_Ks.append(np.stack([k for _, k in loaded]))
+        with timer("predict"):
+            return self._predict(refs, sources, poses, ref_imgs, ref_Ks, src_imgs, src_Ks)
+
+    def _predict(self, refs, sources, poses, ref_imgs, ref_Ks, src_imgs, src_Ks) -> list[FramePrediction]:
         dev = self.device
         kwargs = {}
         if self.uses_features:  # MVSA: cached matching features; its own autocast, geometry in fp32
@@ -226,6 +233,51 @@ class Estimator:
         ]
 
 
+def cpu_bf16_features() -> list[str]:
+    """This CPU's native bf16 features: /proc/cpuinfo flags amx_bf16 / avx512_bf16, torch's capability
+    (AMX-BF16 / AVX512-BF16 kernels) and oneDNN's own check; empty where bf16 is emulated (AVX2)."""
+    from mvsa.inputs import cpu_has_native_bf16
+
+    found = []
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+        found += [flag for flag in ("amx_bf16", "avx512_bf16") if flag in flags]
+    except OSError:  # not Linux
+        pass
+    capability = torch.backends.cpu.get_cpu_capability()  # e.g. "AVX512", "AVX512_BF16", "AMX_BF16"...
+    if "BF16" in capability.upper() or "AMX" in capability.upper():
+        found.append(f"torch {capability}")
+    if found and not cpu_has_native_bf16():
+        return []  # the CPU has it but oneDNN would still emulate it
+    if not found and cpu_has_native_bf16():
+        found.append("oneDNN bf16")
+    return found
+
+
+def resolve_precision(precision: str, device: str, model_name: str) -> tuple[str, str]:
+    """(fp32 | bf16, why) for --precision: auto = bf16 on GPUs and on CPUs with native bf16
+    (AVX512-BF16 / AMX), fp32 elsewhere (emulated bf16 was 34x slower than fp32 on an AVX2 CPU);
+    the plane sweep has no network and always runs in fp32."""
+    if model_name != "mvsa":
+        return "fp32", f"--model {model_name} has no network"
+    if precision != "auto":
+        return precision, "as given"
+    if torch.device(device).type == "cuda":
+        return "bf16", "GPU"
+    features = cpu_bf16_features()
+    if features:
+        return "bf16", "CPU with native bf16: " + ", ".join(features)
+    return "fp32", f"CPU without native bf16 (torch capability {torch.backends.cpu.get_cpu_capability()})"
+
+
+def sweep_working_pixels(resolution_hw) -> int:
+    """Pixel budget of the plane sweep's matching grid at a model resolution (recorded in the settings)."""
+    from mvsa.planesweep import PlaneSweepConfig
+
+    return min(PlaneSweepConfig.max_working_pixels, int(resolution_hw[0] * resolution_hw[1]))
+
+
 def build_estimator(model_name: str, checkpoint: Path | None, resolution_hw, device: str, precision: str,
                     sky_threshold: float, cache: FeatureCache, model=None, model_info: dict | None = None
                     ) -> Estimator:
@@ -239,8 +291,11 @@ def build_estimator(model_name: str, checkpoint: Path | None, resolution_hw, dev
     elif model_name == "planesweep":
         from mvsa.planesweep import PlaneSweep, PlaneSweepConfig
 
-        # match on the chosen model resolution itself (the sweep's own default would shrink it)
-        model = PlaneSweep(PlaneSweepConfig(max_working_pixels=int(resolution_hw[0] * resolution_hw[1])))
+        # the sweep's own matching grid (at most 160x120 pixels, as the network's at 640x480), depth then
+        # upsampled to the model resolution: matching on the model resolution itself was 16x the work at
+        # 640x480 and less accurate (room, 640x480 images, 5 frames: median abs-rel 0.55 % on the
+        # 160x120 grid, 0.58 % on 320x240, 1.49 % on 640x480; benchmarks/bench_precompute.py --sweep-grids)
+        model = PlaneSweep(PlaneSweepConfig(max_working_pixels=sweep_working_pixels(resolution_hw)))
         kind, info = "planesweep", None
     elif model_name == "classical":
         from mvsa.classical import Classical

@@ -65,6 +65,12 @@ class FeatureCache:
             self.bytes -= old_size
             self.evictions += 1
 
+    def discard(self, key: Hashable) -> None:
+        """Forget ``key`` (a frame no later step uses): its memory is freed now, not when the bound is hit."""
+        item = self._items.pop(key, None)
+        if item is not None:
+            self.bytes -= item[1]
+
     def get_or_compute(self, key: Hashable, compute: Callable[[], object]):
         value = self.get(key)
         if value is not None:

@@ -7,6 +7,7 @@ killed or interrupted run loses at most the frame (batch) in flight and a rerun 
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -15,6 +16,40 @@ from mvsa.camera import resize_intrinsics
 from mvsa_splat.precompute import maps_folder as pio
 from mvsa_splat.precompute.confidence import ConsistencyThresholds, consistency_confidence
 from mvsa_splat.precompute.estimator import FrameLoader, read_frame_image, upsample_depth
+
+
+class PhaseTimes:
+    """Wall seconds of each phase of a run, summed over its frames (``mvsa_splat precompute`` prints
+    them at the end and writes them into the index: ``run.summary.phases``)."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        t0, c0 = time.perf_counter(), time.process_time()
+        try:
+            yield
+        finally:
+            self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+            self.cpu[name] = self.cpu.get(name, 0.0) + time.process_time() - c0
+
+    def summary(self, frames: int) -> dict:
+        """{phase: {"s": wall seconds, "cpu_s": process CPU seconds, "s_per_frame"}} in run order."""
+        return {name: {"s": round(s, 3), "cpu_s": round(self.cpu[name], 3),
+                       "s_per_frame": round(s / max(1, frames), 4)} for name, s in self.seconds.items()}
+
+
+def phase_table(phases: dict, total_s: float) -> str:
+    """The per-phase lines ``mvsa_splat precompute`` prints at the end."""
+    lines = ["  phase                 wall s   s/frame   CPU s   share"]
+    for name, t in phases.items():
+        share = t["s"] / total_s if total_s > 0 else 0.0
+        lines.append(f"  {name:20s} {t['s']:8.2f} {t['s_per_frame']:9.3f} {t['cpu_s']:7.2f} {100 * share:6.1f} %")
+    rest = total_s - sum(t["s"] for t in phases.values())
+    lines.append(f"  {'other (set-up, ...)':20s} {rest:8.2f}")
+    return "\n".join(lines)
 
 
 def progress_bar(enabled: bool):
@@ -40,6 +75,15 @@ def make_batches(todo: list[int], sources: dict[int, list[int]], batch_size: int
         else:
             batches.append([index])
     return batches
+
+
+def last_uses(steps: list[list]) -> dict:
+    """Frame -> the last step that reads it (steps: the frames each step reads, in run order)."""
+    last: dict[int, int] = {}
+    for k, frames in enumerate(steps):
+        for frame in frames:
+            last[frame] = k
+    return last
 
 
 def camera_normals(depth: torch.Tensor, K: np.ndarray, smoothing_px: float, out_hw: tuple[int, int]) -> torch.Tensor:
@@ -101,6 +145,12 @@ def phase_depth(ctx, mine: list[int]) -> tuple[int, int]:
     batches = make_batches(todo, ctx.sources, max(1, config.batch_size))
     loader = FrameLoader(ctx.capture, ctx.estimator.resolution_hw, ctx.cache, config.loader_threads)
     label = "depth" + (f" [rank {ctx.rank.rank}]" if ctx.rank.distributed else "")
+    # a frame's image and features leave the cache after the last batch that reads them, so memory
+    # holds the frames around the current one, not the whole capture (hero: ~5 MB per frame)
+    reads = [[i for r in batch for i in [r, *ctx.sources[r]]] for batch in batches]
+    done_after: dict[int, list[int]] = {}
+    for frame, k in last_uses(reads).items():
+        done_after.setdefault(k, []).append(frame)
     try:
         with progress_bar(config.progress and bool(todo)) as bar:
             task = bar.add_task(label, total=len(todo))
@@ -108,11 +158,16 @@ def phase_depth(ctx, mine: list[int]) -> tuple[int, int]:
                 for ahead in batches[k: k + 2]:
                     loader.prefetch([i for r in ahead for i in [r, *ctx.sources[r]]])
                 t0 = time.perf_counter()
-                predictions = ctx.estimator.predict(batch, [ctx.sources[r] for r in batch], loader, ctx.poses)
+                predictions = ctx.estimator.predict(batch, [ctx.sources[r] for r in batch], loader, ctx.poses,
+                                                    timer=ctx.phase_times)
                 predict_s = (time.perf_counter() - t0) / len(batch)
                 for index, prediction in zip(batch, predictions):
                     _write_depth(ctx, index, prediction, loader, predict_s)
-                ctx.save_shard()
+                with ctx.phase_times("index"):
+                    ctx.save_shard()
+                for frame in done_after.get(k, []):
+                    ctx.cache.discard(("image", frame))
+                    ctx.cache.discard(("matching", frame))
                 bar.advance(task, len(batch))
     finally:
         loader.close()
@@ -124,13 +179,16 @@ def _write_depth(ctx, index: int, prediction, loader: FrameLoader, predict_s: fl
     stem = ctx.stems[index]
     K = loader.full_K[index]
     width, height = loader.full_wh[index]
-    depth = upsample_depth(prediction.depth.float(), (height, width))  # [H, W]
-    model_K = resize_intrinsics(K, (height, width), tuple(prediction.depth.shape))
-    normals = camera_normals(prediction.depth, model_K, ctx.config.normal_smoothing, (height, width))
-    normals = torch.where(depth[..., None] > 0, normals, torch.zeros_like(normals))  # [H, W, 3]
+    with ctx.phase_times("upsample"):
+        depth = upsample_depth(prediction.depth.float(), (height, width))  # [H, W]
+    with ctx.phase_times("normals"):
+        model_K = resize_intrinsics(K, (height, width), tuple(prediction.depth.shape))
+        normals = camera_normals(prediction.depth, model_K, ctx.config.normal_smoothing, (height, width))
+        normals = torch.where(depth[..., None] > 0, normals, torch.zeros_like(normals))  # [H, W, 3]
     normal_dtype = np.float16 if ctx.config.normal_dtype == "float16" else np.float32
-    ctx.maps.save_depth(stem, depth.numpy())
-    ctx.maps.save_normal(stem, normals.numpy(), normal_dtype)
+    with ctx.phase_times("write maps"):
+        ctx.maps.save_depth(stem, depth.numpy())
+        ctx.maps.save_normal(stem, normals.numpy(), normal_dtype)
     valid = depth > 0
     entry = _frame_record(ctx, index)
     entry.update(
@@ -167,29 +225,38 @@ def phase_confidence(ctx, mine: list[int]) -> tuple[int, int]:
             todo.append((index, checked))
     label = "confidence" + (f" [rank {ctx.rank.rank}]" if ctx.rank.distributed else "")
     model_width = ctx.estimator.resolution_hw[1]
+    last_read = last_uses([[ctx.stems[index], *checked] for index, checked in todo])
     with progress_bar(ctx.config.progress and bool(todo)) as bar:
         task = bar.add_task(label, total=len(todo))
-        for index, checked in todo:
+        for step, (index, checked) in enumerate(todo):
             t0 = time.perf_counter()
             stem = ctx.stems[index]
             entry = dict(known[stem])
-            depth = _cached_depth(ctx, stem)
+            timer = ctx.phase_times
+            with timer("read maps"):
+                depth = _cached_depth(ctx, stem)
+                src_depths = [_cached_depth(ctx, s) for s in checked]
             scale = depth.shape[1] / model_width  # thresholds are in model pixels
             thresholds = ConsistencyThresholds(ctx.thresholds.rel_depth, ctx.thresholds.reproj_px * scale)
-            confidence = consistency_confidence(
-                depth,
-                torch.tensor(entry["K"], dtype=torch.float64),
-                torch.from_numpy(ctx.poses[index]),
-                [_cached_depth(ctx, s) for s in checked],
-                [torch.tensor(known[s]["K"], dtype=torch.float64) for s in checked],
-                [torch.from_numpy(ctx.poses[ctx.stems.index(s)]) for s in checked],
-                thresholds,
-            )
-            confidence = torch.where(depth > 0, confidence, torch.zeros_like(confidence)).numpy()
-            normals = ctx.maps.load_normal(stem, tuple(depth.shape))  # [H, W, 3], present: frame_files_exist
-            image, _ = read_frame_image(ctx.capture, index)
-            ctx.maps.save_confidence(stem, confidence)
-            ctx.maps.save_preview(stem, pio.preview_jpeg(image, depth.numpy(), normals, confidence, ctx.config.preview_width))
+            with timer("confidence"):
+                confidence = consistency_confidence(
+                    depth,
+                    torch.tensor(entry["K"], dtype=torch.float64),
+                    torch.from_numpy(ctx.poses[index]),
+                    src_depths,
+                    [torch.tensor(known[s]["K"], dtype=torch.float64) for s in checked],
+                    [torch.from_numpy(ctx.poses[ctx.stems.index(s)]) for s in checked],
+                    thresholds,
+                )
+                confidence = torch.where(depth > 0, confidence, torch.zeros_like(confidence)).numpy()
+            with timer("read maps"):
+                normals = ctx.maps.load_normal(stem, tuple(depth.shape))  # [H, W, 3], present: frame_files_exist
+            with timer("write maps"):
+                ctx.maps.save_confidence(stem, confidence)
+            with timer("preview"):
+                image, _ = read_frame_image(ctx.capture, index)
+                ctx.maps.save_preview(stem, pio.preview_jpeg(image, depth.numpy(), normals, confidence,
+                                                             ctx.config.preview_width))
             entry.update(
                 status="done",
                 updated=pio.now(),
@@ -199,7 +266,11 @@ def phase_confidence(ctx, mine: list[int]) -> tuple[int, int]:
                 timings=dict(entry.get("timings", {}), confidence_s=round(time.perf_counter() - t0, 4)),
             )
             ctx.entries[stem] = entry
-            ctx.save_shard()
+            with timer("index"):
+                ctx.save_shard()
+            for name in [stem, *checked]:
+                if last_read[name] == step:
+                    ctx.cache.discard(("depth", name))
             bar.advance(task)
     return len(todo), skipped
 

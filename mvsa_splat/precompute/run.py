@@ -38,8 +38,8 @@ from mvsa_splat.precompute import distributed as dist_utils
 from mvsa_splat.precompute import maps_folder as pio
 from mvsa_splat.precompute.confidence import ConsistencyThresholds
 from mvsa_splat.precompute.feature_cache import FeatureCache
-from mvsa_splat.precompute.estimator import MissingCheckpointError, frame_stem
-from mvsa_splat.precompute.phases import phase_depth, phase_confidence
+from mvsa_splat.precompute.estimator import MissingCheckpointError, frame_stem, sweep_working_pixels
+from mvsa_splat.precompute.phases import PhaseTimes, phase_confidence, phase_depth, phase_table
 from mvsa_splat.precompute.preflight import (PrecomputeInputError, check_device, check_option_ranges,
                                              check_output_writable, writer_lock)
 
@@ -84,8 +84,9 @@ class PrecomputeConfig:
     """Source views per reference frame."""
     device: str = "cpu"
     """cpu, cuda or cuda:N (under torchrun cuda means cuda:LOCAL_RANK)."""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """Network precision (bf16 = autocast)."""
+    precision: Literal["auto", "fp32", "bf16"] = "auto"
+    """Network precision (bf16 = autocast): auto = bf16 on GPUs and on CPUs with native bf16 (AVX512-BF16 / AMX),
+    fp32 elsewhere (emulated bf16 is many times slower); the run prints which it picked and records it."""
     batch_size: int = 1
     """Reference frames per forward pass."""
     frames: str = "all"
@@ -130,6 +131,9 @@ class PrecomputeSummary:
     confidence_skipped: int = 0
     seconds: dict = field(default_factory=dict)
     cache: dict = field(default_factory=dict)
+    phases: dict = field(default_factory=dict)
+    """Per phase (load images, predict, upsample, normals, write maps, index, read maps, confidence,
+    preview): wall and CPU seconds summed over this rank's frames, and wall seconds per frame."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -225,7 +229,7 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
     """Run both phases (see the module docstring); ``model``/``model_info``: an already built
     estimator and the description of its weights instead of ``--checkpoint`` (benchmarks)."""
     from mvsa_splat.captures.validate import validate_capture
-    from mvsa_splat.precompute.estimator import build_estimator
+    from mvsa_splat.precompute.estimator import build_estimator, resolve_precision
 
     # everything is checked (options, device, capture, output folder, checkpoint, settings) before
     # anything is written; --overwrite then replaces each frame's files as its new ones are written
@@ -250,8 +254,11 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
                                          config.keep_aspect)
         sources = select_all(poses, selected, config.num_sources)
         cache = FeatureCache(config.cache_mb * 2**20)
-        estimator = build_estimator(config.model, config.checkpoint, resolution_hw,
-                                    dist_utils.rank_device(config.device, rank), config.precision,
+        device = dist_utils.rank_device(config.device, rank)
+        precision, why = resolve_precision(config.precision, device, config.model)
+        if rank.is_main and config.precision == "auto" and config.model == "mvsa":
+            print(f"mvsa_splat precompute: precision auto -> {precision} ({why})")
+        estimator = build_estimator(config.model, config.checkpoint, resolution_hw, device, precision,
                                     config.sky_threshold, cache, model, model_info)
         settings = _settings(config, estimator, resolution_hw, poses, frames, stems)
         digest = settings_hash(settings)
@@ -288,6 +295,7 @@ def _run_phases(ctx: "RunContext", selected: list[int], started: float) -> Preco
         raise
     summary.seconds["total"] = round(time.perf_counter() - started, 3)
     summary.cache = cache.stats()
+    summary.phases = ctx.phase_times.summary(max(1, summary.depth_computed, summary.confidence_computed))
     if rank.is_main:
         ctx.write_merged_index(summary)
     return summary
@@ -329,7 +337,7 @@ def select_all(poses: np.ndarray, selected: list[int], num_sources: int) -> dict
 def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames, stems) -> dict:
     """Everything the maps depend on (hashed; a change needs --overwrite). Device, batch size and
     threads only change float rounding and are left out."""
-    return {
+    settings = {
         "pipeline": PIPELINE_VERSION,
         "model_kind": estimator.kind,
         "checkpoint_sha256": estimator.checkpoint["sha256"] if estimator.checkpoint else None,
@@ -337,7 +345,7 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         "keep_aspect": config.keep_aspect,
         "num_sources": config.num_sources,
         "num_refinements": 1,
-        "precision": config.precision,
+        "precision": estimator.precision,
         "sky_threshold": config.sky_threshold,
         "confidence_rel_depth": config.confidence_rel_depth,
         "confidence_reproj_px": config.confidence_reproj_px,
@@ -345,6 +353,9 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         "normal_smoothing": config.normal_smoothing,
         "capture": capture_fingerprint(poses, [np.asarray(f.K) for f in frames], stems),
     }
+    if estimator.kind == "planesweep":  # its matching grid (it matched on the model resolution before)
+        settings["sweep_working_pixels"] = sweep_working_pixels(resolution_hw)
+    return settings
 
 
 def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator, max_pixels: int | None) -> dict:
@@ -399,6 +410,7 @@ class RunContext:
     sources: dict[int, list[int]]
     thresholds: ConsistencyThresholds
     entries: dict[str, dict] = field(default_factory=dict)  # this rank's frame entries
+    phase_times: PhaseTimes = field(default_factory=PhaseTimes)
 
     def known_entries(self) -> dict[str, dict]:
         """Every entry with our settings in the merged index and all shard indices (with --overwrite
@@ -465,6 +477,8 @@ def main(argv: list[str] | None = None, prog: str = "mvsa_splat precompute") -> 
             f"confidence: {summary.confidence_computed} computed, {summary.confidence_skipped} already done; "
             f"{summary.seconds.get('total', 0):.1f} s)"
         )
+        if summary.phases:
+            print("time per phase (this process):\n" + phase_table(summary.phases, summary.seconds.get("total", 0.0)))
     return summary
 
 
