@@ -162,3 +162,36 @@ def test_cli_writes_a_capture_and_prints_the_timing(tmp_path, capsys):
 
     with pytest.raises(CaptureError, match="already holds a capture"):
         main([str(out), "--views", "2", "--width", "32", "--height", "24"])
+
+
+def test_texture_modes_change_the_images_only(pair, tmp_path):
+    """--texture low keeps a faint texture, none a uniform albedo per material; ground truth is the same."""
+    import cv2
+
+    full = _arrays(pair["a"])
+    low = _arrays(_synth(tmp_path / "low", texture="low"))
+    none = _arrays(_synth(tmp_path / "none", texture="none"))
+    for other in (low, none):
+        assert np.array_equal(other["depth"], full["depth"]) and np.array_equal(other["normals"], full["normals"])
+
+    def detail(image: np.ndarray) -> float:
+        """Mean |Laplacian| away from depth edges: texture, not geometry."""
+        grey = image.astype(np.float32).mean(axis=2)
+        smooth = np.abs(cv2.Laplacian(full["depth"], cv2.CV_32F)) < 1e-3 * full["depth"].mean()
+        inside = cv2.erode(smooth.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        return float(np.abs(cv2.Laplacian(grey, cv2.CV_32F))[inside].mean())
+
+    assert detail(none["image"]) < 0.2 * detail(low["image"]) < 0.2 * detail(full["image"])
+    assert not np.array_equal(low["image"], none["image"])
+
+
+def test_default_texture_is_full_and_unknown_modes_are_refused(pair, tmp_path):
+    import cv2
+
+    full = _synth(tmp_path / "full", texture="full")
+    for stem in ("frame_00000", "frame_00003"):
+        assert np.array_equal(cv2.imread(str(full / "images" / f"{stem}.png")),
+                              cv2.imread(str(pair["a"] / "images" / f"{stem}.png")))
+    assert json.loads((full / "ground_truth.json").read_text())["texture"] == "full"
+    with pytest.raises(ValueError, match="--texture"):
+        _synth(tmp_path / "bad", texture="shiny")
