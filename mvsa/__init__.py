@@ -22,6 +22,8 @@ _LAZY = {
     "UnsupportedResolutionError": "mvsa.config",
     "build_model": "mvsa.model",
     "MVSAPrediction": "mvsa.prediction",
+    "Classical": "mvsa.classical",
+    "ClassicalConfig": "mvsa.classical",
 }
 
 if TYPE_CHECKING:
@@ -29,6 +31,7 @@ if TYPE_CHECKING:
     from mvsa.inputs import MVSAInputs
     from mvsa.model import MVSA, build_model
     from mvsa.prediction import MVSAPrediction
+    from mvsa.classical import Classical, ClassicalConfig
 
 
 def load_model(*args, **kwargs) -> MVSA:

@@ -3,7 +3,7 @@
 1. `mvsa_splat synth`: a synthetic room with true depth, normals and mesh;
 2. `mvsa_splat precompute`: MVSA depths, normals and confidences for every view — the real network
    when ``MVSA_CHECKPOINT`` (or ``--checkpoint``) points to the official weights, otherwise the
-   weights-free plane sweep (said so loudly);
+   weights-free classical estimator (plane sweep + planar completion, said so loudly);
 3. `ns-train`: plain Splatfacto (the capture's sparse points as seed, no MVSA term) and
    mvsa-splatfacto (seeded from the maps, regularised by them) for the same schedule, on the same
    rasteriser (our CPU tile rasteriser on a CPU, gsplat on a GPU);
@@ -50,7 +50,7 @@ class DemoConfig:
     """Max depth fused into every mesh (capture units). The paper's 3.5 m (ScanNet) would drop the far
     half of the synthetic room, whose depths reach 6 units; every mesh uses the same value."""
     checkpoint: Path | None = None
-    """Official MVSAnywhere checkpoint (default: $MVSA_CHECKPOINT; without one, the plane sweep is used)."""
+    """Official MVSAnywhere checkpoint (default: $MVSA_CHECKPOINT; without one, the weights-free classical estimator is used)."""
     device: str = "auto"
     """cpu, cuda or auto."""
     seed: int = 0
@@ -83,7 +83,7 @@ def check_demo_options(config: DemoConfig) -> None:
         raise DemoInputError(f"--device {config.device!r}: cpu, cuda[:N] or auto")
     if config.checkpoint is not None and not Path(config.checkpoint).is_file():
         raise DemoInputError(f"--checkpoint {config.checkpoint}: no such file; pass the path of "
-                             f"mvsanywhere_hero.ckpt, or leave it out to use the plane sweep")
+                             f"mvsanywhere_hero.ckpt, or leave it out to use the weights-free classical estimator")
 
 
 def _device(name: str) -> str:
@@ -158,9 +158,9 @@ def run(config: DemoConfig) -> dict:
         estimator = ["--checkpoint", str(checkpoint)]
         print(f"[demo] depth estimator: MVSAnywhere from {checkpoint}")
     else:
-        estimator = ["--model", "planesweep"]
+        estimator = ["--model", "classical"]
         print("[demo] depth estimator: NO MVSA checkpoint given (set MVSA_CHECKPOINT=path/to/mvsanywhere_hero.ckpt for the "
-              "real network) -> using the weights-free plane sweep")
+              "real network) -> using the weights-free classical estimator (plane sweep + planar completion)")
     timings["precompute"] = _step(
         "precompute MVSA maps",
         mvsa + ["precompute", "--data", str(capture), *estimator, "--device", device, *(["--overwrite"] if config.fresh else [])],
@@ -214,13 +214,13 @@ def run(config: DemoConfig) -> dict:
     )
     metrics = json.loads((report / "metrics.json").read_text())
     total = time.perf_counter() - start
-    print(f"\n[demo] depth estimator: {'MVSAnywhere ' + str(checkpoint) if checkpoint else 'plane sweep (no checkpoint)'}")
+    print(f"\n[demo] depth estimator: {'MVSAnywhere ' + str(checkpoint) if checkpoint else 'classical (no checkpoint)'}")
     print(f"[demo] {'mesh':<18} {'F-score':>8} {'chamfer':>9} {'accuracy':>9} {'completion':>10}")
     for label, m in metrics.items():
         print(f"[demo] {label:<18} {m['fscore']:8.3f} {m['chamfer']:9.4f} {m['accuracy']:9.4f} {m['completion']:10.4f}")
     print(f"[demo] report: {report / 'report.html'} ({total:.0f} s in all; step logs in {logs})")
     summary = {"metrics": metrics, "timings_s": timings, "total_s": total, "device": device,
-               "estimator": str(checkpoint) if checkpoint else "planesweep"}
+               "estimator": str(checkpoint) if checkpoint else "classical"}
     (out / "demo_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 

@@ -174,3 +174,22 @@ def test_predict_interface_end_to_end():
     assert abs(tau37 - tau) < 0.1
     ratio = (pred37.depth.double() / pred.depth.double())[truth > 0]
     assert abs(float(ratio.median()) / 37.0 - 1.0) < 0.02
+
+
+def test_precompute_model_classical_writes_maps(tmp_path):
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
+    from mvsa_splat.precompute.maps_folder import MapsFolder
+    from mvsa_splat.precompute.run import PrecomputeConfig, run_precompute
+
+    root = tmp_path / "cap"
+    synthesize_capture(root, scene="room", views=4, width=64, height=48, points=50, colmap=False, texture="none")
+    summary = run_precompute(PrecomputeConfig(data=root, model="classical", num_sources=3, num_threads=1,
+                                              progress=False))
+    folder = MapsFolder.of_capture(root)
+    assert summary.depth_computed == 4 and summary.confidence_computed == 4
+    index = folder.read_index()
+    assert index["model"]["kind"] == "classical" and index["model"]["checkpoint"] is None
+    depth = folder.load_depth("frame_00001")
+    assert depth.shape == (48, 64) and (depth > 0).mean() > 0.9
+    confidence = folder.load_confidence("frame_00001", depth.shape)
+    assert 0.0 < confidence.mean() < 1.0  # earned per pixel from the other views, not 1 by construction

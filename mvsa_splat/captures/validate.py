@@ -119,8 +119,8 @@ def recompute_command(data: Path, maps_root: Path, index: dict | None, stems: li
     args = ["mvsa_splat", "precompute", "--data", str(data)]
     settings = (index or {}).get("settings", {}) if isinstance(index, dict) else {}
     model = (index or {}).get("model", {}) if isinstance(index, dict) else {}
-    if settings.get("model_kind") == "planesweep":
-        args += ["--model", "planesweep"]
+    if settings.get("model_kind") in ("planesweep", "classical"):
+        args += ["--model", settings["model_kind"]]
     elif isinstance(model, dict) and isinstance(model.get("checkpoint"), dict) and model["checkpoint"].get("path"):
         args += ["--checkpoint", str(model["checkpoint"]["path"])]
     if Path(maps_root).resolve() != Path(default_root).resolve():
