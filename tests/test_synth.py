@@ -158,10 +158,9 @@ def test_cli_writes_a_capture_and_prints_the_timing(tmp_path, capsys):
     capture = load_capture(out)
     assert len(capture) == 2 and capture.image_size == (32, 24)
     assert not (out / "sparse").exists()
-    from mvsa_splat.captures import CaptureError
-
-    with pytest.raises(CaptureError, match="already holds a capture"):
+    with pytest.raises(SystemExit) as exit_:  # issue 16: one line naming OUT, rc 2, no traceback
         main([str(out), "--views", "2", "--width", "32", "--height", "24"])
+    assert exit_.value.code == 2 and "already holds a capture" in capsys.readouterr().err
 
 
 def test_texture_modes_change_the_images_only(pair, tmp_path):

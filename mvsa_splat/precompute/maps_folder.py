@@ -119,6 +119,12 @@ class MapsFolder:
         for "done"."""
         kinds = ["depth", "normal"] + (["confidence"] if status == "done" else [])
         hw = None if image_hw is None else tuple(int(v) for v in image_hw)
+        problem = self._frame_problem(stem, kinds, hw, image_hw)
+        if problem is None and status == "done" and not self.has("preview", stem):
+            return f"{self.path('preview', stem)}: missing"
+        return problem
+
+    def _frame_problem(self, stem: str, kinds: list[str], hw, image_hw) -> str | None:
         for kind in kinds:
             path = self.path(kind, stem)
             try:
@@ -138,8 +144,6 @@ class MapsFolder:
                 return f"{path}: {kind} holds NaN or infinite values"
             if kind == "confidence" and (array.min() < 0 or array.max() > 1):
                 return f"{path}: confidence outside [0, 1]"
-        if status == "done" and not self.has("preview", stem):
-            return f"{self.path('preview', stem)}: missing"
         return None
 
     # ------------------------------------------------------------------------------------ index
