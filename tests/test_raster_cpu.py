@@ -269,11 +269,15 @@ def test_unsupported_arguments_raise_clear_errors(kwargs, message):
         rasterization(params[0], params[1], params[2], params[3][:19], params[4], view, K, W, H)
 
 
-def test_get_rasterization_picks_ours_without_a_working_gsplat_cuda():
+def test_get_rasterization_picks_ours_without_a_working_gsplat_cuda(monkeypatch):
+    from mvsa_splat.raster import fast
     from mvsa_splat.raster.select import get_rasterization, gsplat_cuda_works
 
+    cpu = fast.rasterization if fast.available() else rasterization  # compiled where numba works
+    assert get_rasterization("cpu") is cpu and get_rasterization(torch.device("cpu")) is cpu
+    assert get_rasterization("mps") is rasterization  # the portable pure-PyTorch path
+    monkeypatch.setattr(fast, "available", lambda: False)
     assert get_rasterization("cpu") is rasterization
-    assert get_rasterization(torch.device("cpu")) is rasterization
     if not gsplat_cuda_works():
         assert get_rasterization("cuda") is rasterization
     else:

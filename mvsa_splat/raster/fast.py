@@ -1,10 +1,14 @@
-"""The CPU tile rasteriser with its compositing in numba kernels (`fused.py`): `rasterization`
-has the signature, the rules and the returns of `tiles.rasterization` (which stays the portable
-pure-PyTorch path: MPS, or machines where numba is missing or fails to compile).
+"""The CPU tile rasteriser with its projection and compositing in numba kernels (`fused_project.py`,
+`fused.py`): `rasterization` has the signature, the rules and the returns of `tiles.rasterization`
+(which stays the portable pure-PyTorch path: MPS, or machines where numba is missing or fails to
+compile), and is what `select.get_rasterization` gives on a CPU.
 
-Projection, SH colours and the culling stay the autograd code of `project.py`; only the
-compositing (binning, forward and its hand-written backward) runs compiled. `available()` says
-whether the compiled path works here (it compiles and renders a tiny scene once per process).
+Projection (forward and hand-written backward), binning and compositing (forward and backward) run
+compiled; SH colours, background and render modes stay the autograd code of `tiles` / `project`.
+The projection falls back to `project.project_gaussians` when covariances are given instead of
+quats / scales or when the cameras need gradients (a camera optimiser). `available()` says whether
+the compiled path works here (it compiles, or loads from numba's cache, and renders a tiny scene
+once per process).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from mvsa_splat.raster import project as project_module
 from mvsa_splat.raster import tiles
 
 _LOG = logging.getLogger(__name__)
@@ -107,6 +112,58 @@ class _FusedComposite(torch.autograd.Function):
         return out(0, 2), out(2, 5), out(5, 6)[:, 0], out(6, 6 + D), None, None
 
 
+class _FusedProjection(torch.autograd.Function):
+    """project.project_gaussians by `fused_project.project_forward` / `project_backward`."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, viewmats, Ks, width, height, eps2d, near, far, radius_clip):
+        from mvsa_splat.raster import fused_project
+
+        C, N = viewmats.shape[0], means.shape[0]
+        arrays = [_numpy(x) for x in (means, quats, scales)]
+        dtype = arrays[0].dtype
+        cams = [_numpy(x).astype(np.float64) for x in (viewmats, Ks)]
+        means2d, conics = np.empty((C, N, 2), dtype), np.empty((C, N, 3), dtype)
+        depths, comps, radii = np.empty((C, N), dtype), np.empty((C, N), dtype), np.empty((C, N), np.int32)
+        with _KERNEL_LOCK:
+            _set_threads()
+            fused_project.project_forward(*arrays, *cams, width, height, eps2d, near, far, radius_clip,
+                                          means2d, depths, conics, comps, radii)
+        radii = torch.from_numpy(radii)
+        ctx.mark_non_differentiable(radii)
+        ctx.arrays, ctx.cams, ctx.size, ctx.eps2d, ctx.radii = arrays, cams, (width, height), eps2d, radii
+        return (torch.from_numpy(means2d), torch.from_numpy(depths), torch.from_numpy(conics),
+                torch.from_numpy(comps), radii)
+
+    @staticmethod
+    def backward(ctx, v_means2d, v_depths, v_conics, v_comps, _):
+        from mvsa_splat.raster import fused_project
+
+        N = ctx.arrays[0].shape[0]
+        grads = [np.zeros((N, k)) for k in (3, 4, 3)]  # float64
+        f64 = lambda x: _numpy(x).astype(np.float64, copy=False)  # noqa: E731
+        with _KERNEL_LOCK:
+            _set_threads()
+            fused_project.project_backward(*ctx.arrays, *ctx.cams, *ctx.size, ctx.eps2d, _numpy(ctx.radii),
+                                           f64(v_means2d), f64(v_depths), f64(v_conics), f64(v_comps), *grads)
+        dtype = torch.from_numpy(ctx.arrays[0][:0]).dtype
+        return (*(torch.from_numpy(g).to(dtype) for g in grads), None, None, None, None, None, None, None, None)
+
+
+def project(means: Tensor, quats: Optional[Tensor], scales: Optional[Tensor], viewmats: Tensor, Ks: Tensor,
+            width: int, height: int, eps2d: float = 0.3, near_plane: float = 0.01, far_plane: float = 1e10,
+            radius_clip: float = 0.0, calc_compensations: bool = False,
+            covars: Optional[Tensor] = None) -> project_module.Projection:
+    """`project.project_gaussians`, compiled where it can be (quats / scales given, cameras constant)."""
+    if covars is not None or quats is None or scales is None or viewmats.requires_grad or Ks.requires_grad:
+        return project_module.project_gaussians(
+            means, quats, scales, viewmats, Ks, width, height, eps2d=eps2d, near_plane=near_plane,
+            far_plane=far_plane, radius_clip=radius_clip, calc_compensations=calc_compensations, covars=covars)
+    means2d, depths, conics, comps, radii = _FusedProjection.apply(
+        means, quats, scales, viewmats, Ks, width, height, eps2d, near_plane, far_plane, radius_clip)
+    return project_module.Projection(radii, means2d, depths, conics, comps if calc_compensations else None)
+
+
 def _composite_fused(
     s: tiles.Splats, n_cameras: int, width: int, height: int, tile_size: int, abs_sink: Optional[Tensor] = None,
 ) -> Tuple[Tensor, Tensor]:
@@ -123,7 +180,7 @@ def rasterization(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tenso
     if means.device.type != "cpu":
         raise tiles.RasterizationError(f"the compiled rasteriser runs on the CPU; got tensors on {means.device}")
     return tiles._render(_composite_fused, means, quats, scales, opacities, colors, viewmats, Ks,
-                         width, height, **kwargs)
+                         width, height, projector=project, **kwargs)
 
 
 @functools.lru_cache(maxsize=None)

@@ -362,6 +362,7 @@ def _render(
     backgrounds: Optional[Tensor] = None, render_mode: str = "RGB", sparse_grad: bool = False,
     absgrad: bool = False, rasterize_mode: str = "classic", channel_chunk: int = 32,
     distributed: bool = False, camera_model: str = "pinhole", covars: Optional[Tensor] = None,
+    projector: Callable = project_gaussians,
 ) -> Tuple[Tensor, Tensor, Dict]:
     if render_mode not in RENDER_MODES:
         raise RasterizationError(f"render_mode {render_mode!r} is not one of {RENDER_MODES}")
@@ -373,7 +374,7 @@ def _render(
         raise RasterizationError("distributed=True / sparse_grad=True need gsplat's CUDA backend; pass False")
     _check_inputs(means, quats, scales, opacities, colors, viewmats, Ks, sh_degree, covars)
     C, N = viewmats.shape[0], means.shape[0]
-    proj = project_gaussians(
+    proj = projector(
         means, quats, scales, viewmats, Ks, width, height, eps2d=eps2d, near_plane=near_plane,
         far_plane=far_plane, radius_clip=radius_clip,
         calc_compensations=rasterize_mode == "antialiased", covars=covars,
