@@ -12,7 +12,7 @@ STAMP := $(VENV)/.mvsa-splat-installed
 # torch/torchvision first in the same resolve: on this machine class pip takes them from local
 # files; open3d 0.20.0 needs the system libusb and its ScalableTSDFVolume returns empty meshes.
 PIP_REQUIREMENTS := torch==2.14.1 torchvision==0.29.1 nerfstudio==1.1.5 open3d==0.19.0 \
-	"numpy<2" "pandas<3" trimesh opencv-python-headless scikit-image pytest
+	"numpy<2" "pandas<3" trimesh opencv-python-headless scikit-image numba pytest
 
 .PHONY: demo test setup system-deps clean-venv
 
