@@ -287,10 +287,10 @@ def heldout_psnr(config_path: Path) -> float:
     import torch
     from nerfstudio.utils.eval_utils import eval_setup
 
-    from mvsa_splat.meshing.extract import _numpy_checkpoint_globals
+    from mvsa_splat.splat.checkpoint_globals import register_checkpoint_globals
 
-    with torch.serialization.safe_globals(_numpy_checkpoint_globals()):
-        _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
+    register_checkpoint_globals()
+    _, pipeline, _, _ = eval_setup(config_path, test_mode="test")
     dataset, model = pipeline.datamanager.eval_dataset, pipeline.model
     values = []
     with torch.no_grad():

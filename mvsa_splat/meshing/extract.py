@@ -145,23 +145,18 @@ def capture_from_ns(
     return flip_opencv_opengl(c2w_capture_opengl)
 
 
-def _numpy_checkpoint_globals() -> list:
-    dtypes = [getattr(np.dtypes, name) for name in dir(np.dtypes) if name.endswith("DType")]
-    return [np.core.multiarray.scalar, np.dtype, *dtypes]
-
-
 def _load_pipeline(config_path: Path):
     """(pipeline, checkpoint path, step) of a trained run, with errors that say what to do."""
-    import torch
     from nerfstudio.utils.eval_utils import eval_setup
+
+    from mvsa_splat.splat.checkpoint_globals import register_checkpoint_globals
 
     if not config_path.is_file():
         raise MeshError(f"{config_path}: no such config; pass the config.yml that ns-train wrote")
+    # nerfstudio checkpoints hold numpy scalars, which torch>=2.6's weights-only loading refuses
+    register_checkpoint_globals()
     try:
-        # nerfstudio checkpoints hold numpy scalars, which torch>=2.6's weights-only loading refuses;
-        # allow exactly those (still no arbitrary code) instead of weights_only=False.
-        with torch.serialization.safe_globals(_numpy_checkpoint_globals()):
-            _, pipeline, checkpoint, step = eval_setup(config_path, test_mode="inference")
+        _, pipeline, checkpoint, step = eval_setup(config_path, test_mode="inference")
     except KeyError as err:
         raise MeshError(f"{config_path}: unknown method {err}; is the mvsa-splat plugin installed (pip install -e .)?") from err
     return pipeline, checkpoint, step
