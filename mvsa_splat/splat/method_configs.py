@@ -8,6 +8,12 @@ Plain Splatfacto on the same (CPU) rasteriser, for comparisons:
 ``ns-train mvsa-splatfacto --pipeline.model.regularise False ...`` turns every MVSA term off,
 renders exactly as Splatfacto and needs no precomputed maps: the datamanager attaches maps where
 they exist, and the model alone decides whether it needs them (it refuses to start without).
+
+Importing this module (nerfstudio does, through the entry point, before any command loads a
+checkpoint) also allow-lists the numpy scalars nerfstudio's checkpoints hold for torch's
+weights-only loading (``mvsa_splat.splat.checkpoint_globals``), so ``ns-viewer``, ``ns-export``,
+``ns-render`` and ``ns-eval`` load our runs under torch >= 2.6, and makes nerfstudio's start-up
+skip a slow stack walk (``mvsa_splat.splat.startup``).
 """
 
 from __future__ import annotations
@@ -20,8 +26,13 @@ from nerfstudio.engine.trainer import TrainerConfig
 from nerfstudio.pipelines.base_pipeline import VanillaPipelineConfig
 from nerfstudio.plugins.types import MethodSpecification
 
+from mvsa_splat.splat.checkpoint_globals import register_checkpoint_globals
 from mvsa_splat.splat.datamanager import MVSADatamanagerConfig
 from mvsa_splat.splat.model import MVSASplatfactoModelConfig
+from mvsa_splat.splat.startup import speed_up_external_method_placeholders
+
+register_checkpoint_globals()
+speed_up_external_method_placeholders()
 
 
 def _optimizers(bilateral_lr: float) -> dict:
