@@ -50,8 +50,8 @@ __all__ = ["ClassicalConfig", "Classical", "complete_depth", "CompletionInputs"]
 class ClassicalConfig:
     """Settings of the weights-free estimator (sweep, segments, planar prior, re-scoring)."""
 
-    sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(max_working_pixels=320 * 240))
-    """The plane sweep that gives the confident depths (default: matching on a 320x240 grid)."""
+    sweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
+    """The plane sweep that gives the confident depths (default: its own, matching on a 160x120 grid)."""
     max_completion_pixels: int = 320 * 240
     """Segments, planes and re-scoring run on a grid of at most this many pixels (aspect kept); the
     planes are then evaluated at the input resolution."""

@@ -300,7 +300,7 @@ def build_estimator(model_name: str, checkpoint: Path | None, resolution_hw, dev
     elif model_name == "classical":
         from mvsa.classical import Classical
 
-        model = Classical()  # its own sweep and completion grids (at most 320x240 each), planes at the model size
+        model = Classical()  # sweep on 160x120, completion on <= 320x240, planes evaluated at the model size
         kind, info = "classical", None
     else:
         from mvsa.checkpoint import load_model
