@@ -24,7 +24,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import List, Literal
+from typing import Literal, Tuple
 
 import tyro
 
@@ -39,11 +39,11 @@ class BenchDepthConfig:
 
     out: Path = Path("bench_depth_out")
     """Working folder (captures, maps, bench_depth.json)."""
-    scenes: List[Scene] = ("room", "objects", "outdoor")
+    scenes: Tuple[Scene, ...] = ("room", "objects", "outdoor")
     """Synthetic scenes."""
-    textures: List[Texture] = ("none", "low", "full")
+    textures: Tuple[Texture, ...] = ("none", "low", "full")
     """`mvsa_splat synth --texture` values."""
-    models: List[Model] = ("planesweep", "classical")
+    models: Tuple[Model, ...] = ("planesweep", "classical")
     """`mvsa_splat precompute --model` values."""
     views: int = 40
     """Views per capture."""
