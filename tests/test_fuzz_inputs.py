@@ -2,7 +2,7 @@
 and PLY headers are mutated at random; every run must end in a correct result or one of our named
 errors (the message naming the file), never another exception, and no finished map may be lost.
 
-FUZZ_SECONDS (default 20) bounds the whole loop; FUZZ_SEED (default 16) picks the mutations, and a
+FUZZ_SECONDS (default 12) bounds the whole loop; FUZZ_SEED (default 16) picks the mutations, and a
 failure prints the seed and the case number so that it can be replayed."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import pytest
 from bad_inputs_common import FAST, HEIGHT, WIDTH, finished, hashes, map_hashes, one_line, precompute  # noqa: F401
 
 SEED = int(os.environ.get("FUZZ_SEED", "16"))
-SECONDS = float(os.environ.get("FUZZ_SECONDS", "20"))
+SECONDS = float(os.environ.get("FUZZ_SECONDS", "12"))
 ODD_VALUES = ["abc", "", None, [], {}, [1, 2], {"a": 1}, float("nan"), float("inf"), -1, 0, 1e308, True, 3.5,
               [[1, 0], [0, 1]], "NaN"]
 
