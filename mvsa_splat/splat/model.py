@@ -19,7 +19,11 @@ What it changes in nerfstudio's SplatfactoModel (1.1.5, gsplat 1.4):
   views lack maps (the datamanager records which have them); ``--pipeline.model.regularise False``
   turns the terms off, needs no maps and renders exactly as Splatfacto does (for comparisons);
 - LPIPS: torchmetrics downloads AlexNet when it is built; without the weights in the torch hub
-  cache it is skipped with one warning instead of failing (``mvsa_splat.splat.offline_lpips``).
+  cache it is skipped with one warning instead of failing (``mvsa_splat.splat.offline_lpips``);
+- ``get_outputs_for_camera`` (nerfstudio's render-for-display path: the viewer, ns-render, ns-eval)
+  adds the geometry as images — ``gaussian_normals``, ``surface_depth``, ``depth_normal_consistency``
+  — in place of the raw unit "normal" vectors, which ``get_outputs`` keeps (``mvsa_splat.splat.viewer``);
+  its ``viewer_panel`` shows the MVSA maps of the view being trained on in the viewer.
 """
 
 from __future__ import annotations
@@ -52,6 +56,7 @@ from mvsa_splat.splat.channels import RenderNeeds, colours_with_geometry, evalua
 from mvsa_splat.splat.offline_lpips import offline_lpips
 from mvsa_splat.splat.seeding import SEED_SHAPES_KEY
 from mvsa_splat.splat.surface import SurfaceDepthKind
+from mvsa_splat.splat.viewer import MVSAViewerPanel, display_outputs
 
 
 def masked_area_mean(mask: torch.Tensor, factor: int) -> torch.Tensor:
@@ -143,6 +148,8 @@ class MVSASplatfactoModel(SplatfactoModel):
             self.gauss_params["features_rest"].data.zero_()
         self._apply_seed_shapes()
         self._last_K: Optional[torch.Tensor] = None
+        self.viewer_panel = MVSAViewerPanel()  # found and set up by nerfstudio's viewer, when there is one
+        self._trained_view: Optional[int] = None  # the image of the last training step, for the panel
         if self.config.rasterize_mode not in ("antialiased", "classic"):  # Splatfacto checks it at each render
             raise ValueError(f"--pipeline.model.rasterize-mode {self.config.rasterize_mode!r}: use 'classic' or 'antialiased'")
 
@@ -191,6 +198,10 @@ class MVSASplatfactoModel(SplatfactoModel):
 
             return rasterization
         return tiles.rasterization
+
+    def uses_cpu_rasteriser(self) -> bool:
+        """True when renders go through one of our CPU rasterisers (mvsa_splat.raster) instead of gsplat's CUDA one."""
+        return getattr(self._rasterization(), "__module__", "").startswith("mvsa_splat.raster")
 
     def _needed_renders(self) -> RenderNeeds:
         """What this render must carry: evaluation everything (the surface depth as configured);
@@ -295,6 +306,15 @@ class MVSASplatfactoModel(SplatfactoModel):
             self.strategy.step_pre_backward(self.gauss_params, self.optimizers, self.strategy_state, self.step, self.info)
         return self._outputs(camera, render, alpha, needs, K[0])
 
+    def get_outputs_for_camera(self, camera: Cameras, obb_box=None) -> Dict[str, torch.Tensor]:
+        """Splatfacto's display render plus the geometry as images (mvsa_splat.splat.viewer); the raw
+        unit normals are left out (as colours they would wrap around), get_outputs has them."""
+        outputs = super().get_outputs_for_camera(camera, obb_box=obb_box)
+        if self._last_K is not None:
+            outputs.update(display_outputs(outputs, self._last_K))
+        outputs.pop("normal", None)
+        return outputs
+
     # --------------------------------------------------------------- regularisers
 
     def _term_weight(self, term: str) -> float:
@@ -391,6 +411,7 @@ class MVSASplatfactoModel(SplatfactoModel):
         loss_dict = super().get_loss_dict(outputs, batch, metrics_dict)
         if not self.training:
             return loss_dict
+        self._trained_view = int(batch["image_idx"]) if "image_idx" in batch else None
         if TERMS_KEY not in outputs:  # computed once per render, kept with it (nothing stale later)
             outputs[TERMS_KEY] = self.regulariser_terms(outputs, batch)
         terms: Dict[str, torch.Tensor] = outputs[TERMS_KEY]
@@ -416,8 +437,10 @@ class MVSASplatfactoModel(SplatfactoModel):
         if "surface_depth" in outputs:
             surface_depth = outputs["surface_depth"]
             images["surface_depth"] = surface_depth / surface_depth.max().clamp_min(1e-12)
-        if "normal" in outputs:
-            images["normal"] = (outputs["normal"] + 1.0) / 2.0
+        if "gaussian_normals" in outputs:
+            images["normal"] = outputs["gaussian_normals"]
+        elif "normal" in outputs:
+            images["normal"] = (1.0 - outputs["normal"]) / 2.0
         maps = batch_maps(batch, self.device)
         if maps is not None and outputs.get("depth") is not None:
             size = tuple(outputs["rgb"].shape[:2])
@@ -441,7 +464,12 @@ class MVSASplatfactoModel(SplatfactoModel):
         if self.config.regularise and self.config.prior_prune.every > 0:
             datamanager = training_callback_attributes.pipeline.datamanager
             callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self.prune_floaters, args=[datamanager]))
+        callbacks.append(TrainingCallback([TrainingCallbackLocation.AFTER_TRAIN_ITERATION], self._follow_in_viewer))
         return callbacks
+
+    def _follow_in_viewer(self, step: int) -> None:
+        """Show the MVSA maps of the view just trained on in the viewer's prior panel (no viewer: nothing)."""
+        self.viewer_panel.after_train_step(self._trained_view)
 
     def prune_floaters(self, datamanager, step: int) -> int:
         """At the pruning steps: remove the Gaussians in front of the training views' MVSA depth
