@@ -14,7 +14,7 @@ STAMP := $(VENV)/.mvsa-splat-installed
 PIP_REQUIREMENTS := torch==2.14.1 torchvision==0.29.1 nerfstudio==1.1.5 open3d==0.19.0 \
 	"numpy<2" "pandas<3" trimesh opencv-python-headless scikit-image numba pytest
 
-.PHONY: demo test setup system-deps clean-venv
+.PHONY: demo test setup system-deps tool-deps clean-venv
 
 setup: $(STAMP)
 
@@ -33,10 +33,22 @@ system-deps:
 		else echo "open3d needs libgomp1 and libgl1: install them with your package manager"; fi; \
 	fi
 
+# Programs the tests drive, checked on every `make test` (cheap): headless Chromium loads the
+# nerfstudio viewer (tests/test_viewer_browser.py), and ns-render refuses to start without ffmpeg.
+TOOL_DEPS := chromium ffmpeg
+tool-deps:
+	@missing=""; for p in $(TOOL_DEPS); do command -v $$p >/dev/null || missing="$$missing $$p"; done; \
+	if [ -n "$$missing" ]; then \
+		if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+			echo "installing$$missing with apt"; \
+			apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
+		else echo "the viewer and ns-render tests need$$missing: install it with your package manager (Debian: apt-get install$$missing)"; fi; \
+	fi
+
 demo: $(STAMP)
 	$(PY) -m mvsa_splat demo
 
-test: $(STAMP)
+test: $(STAMP) tool-deps
 	$(PY) -m pytest -q
 
 clean-venv:
