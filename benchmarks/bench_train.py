@@ -16,6 +16,16 @@ depth (abs-rel, inliers within 5 %), PSNR on the held-out and training views, an
 time of each run relative to plain Splatfacto: wall time (median of paired steps) and this process's
 CPU time (total over the run; robust to the load of other processes on a shared machine).
 Writes OUT/bench_train.json.
+
+    .venv/bin/python benchmarks/bench_train.py --compare-rasterizers --views 40 --width 640 --height 480 \
+        [--iterations 60] [--full-resolution]
+
+instead times mvsa-splatfacto (oracle maps, seeded from them) with today's pure-PyTorch CPU
+rasteriser (``--pipeline.model.rasterizer torch``) and the compiled one (``auto``, what a CPU run
+gets) in lock-step: same capture, same seed, ns-train's own schedule (1/4 resolution for the first
+3000 steps, densification from step 500) unless --full-resolution; prints the per-iteration wall
+and CPU medians, their paired ratio, the load average, and both runs' first-step losses (they
+must agree: same maths). Writes OUT/bench_train_rasterizers.json.
 """
 
 from __future__ import annotations
@@ -23,6 +33,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import random
 import statistics
 import time
 from dataclasses import asdict, dataclass
@@ -64,6 +75,10 @@ class BenchConfig:
     """torch CPU threads."""
     seed: int = 0
     """Seed of the capture, the noise and the training."""
+    compare_rasterizers: bool = False
+    """Time iterations with the PyTorch and the compiled CPU rasteriser in lock-step (no quality runs)."""
+    full_resolution: bool = False
+    """With --compare-rasterizers: render at full resolution from the first step (num_downscales 0)."""
 
 
 def _synthesize(cfg: BenchConfig) -> Path:
@@ -95,7 +110,8 @@ def _planesweep_maps(root: Path, width: int, height: int) -> Optional[Path]:
     return output
 
 
-def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: bool, name: str):
+def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: bool, name: str,
+             rasterizer: str = "auto", bench_schedule: bool = True):
     from mvsa_splat.splat.method_configs import mvsa_splatfacto
 
     config = copy.deepcopy(mvsa_splatfacto.config)
@@ -113,8 +129,12 @@ def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: boo
         config.pipeline.datamanager.seed = "sparse"
     model = config.pipeline.model
     model.regularise = regularise
-    model.resolution_schedule = cfg.resolution_schedule
-    model.warmup_length = cfg.refine_start
+    model.rasterizer = rasterizer
+    if bench_schedule:
+        model.resolution_schedule = cfg.resolution_schedule
+        model.warmup_length = cfg.refine_start
+    if cfg.full_resolution:
+        model.num_downscales = 0
     config.set_timestamp()
     torch.manual_seed(cfg.seed)
     trainer = config.setup(local_rank=0, world_size=1)
@@ -125,16 +145,83 @@ def _trainer(cfg: BenchConfig, data: Path, maps: Optional[Path], regularise: boo
 def _step(trainer, step: int) -> Tuple[float, float]:
     """One iteration exactly as nerfstudio's Trainer.train runs it, minus logging:
     (wall seconds, CPU seconds of this process; the latter is robust to other processes' load)."""
+    return _timed_step(trainer, step)[:2]
+
+
+def _timed_step(trainer, step: int) -> Tuple[float, float, float]:
+    """_step's (wall, CPU) seconds and the iteration's total loss."""
     from nerfstudio.engine.callbacks import TrainingCallbackLocation
 
     wall, cpu = time.perf_counter(), time.process_time()
     trainer.pipeline.train()
     for callback in trainer.callbacks:
         callback.run_callback_at_location(step, location=TrainingCallbackLocation.BEFORE_TRAIN_ITERATION)
-    trainer.train_iteration(step)
+    loss = trainer.train_iteration(step)[0]
     for callback in trainer.callbacks:
         callback.run_callback_at_location(step, location=TrainingCallbackLocation.AFTER_TRAIN_ITERATION)
-    return time.perf_counter() - wall, time.process_time() - cpu
+    return time.perf_counter() - wall, time.process_time() - cpu, float(loss)
+
+
+def compare_rasterizers(cfg: BenchConfig) -> dict:
+    """--compare-rasterizers: today's PyTorch rasteriser vs the compiled one, iteration for iteration."""
+    import os
+
+    from mvsa_splat.raster import fast
+    from mvsa_splat.splat.datamanager import write_maps_from_ground_truth
+
+    torch.set_num_threads(cfg.threads)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    if not fast.available():
+        raise SystemExit("bench_train: the compiled rasteriser is unavailable here (is numba installed?)")
+    root = _synthesize(cfg)
+    oracle = root / "mvsa_oracle"
+    if not (oracle / "mvsa_index.json").is_file():
+        write_maps_from_ground_truth(root, cfg.noise, cfg.normal_noise_deg, seed=cfg.seed, output=oracle)
+    trainers = {name: _trainer(cfg, root, oracle, True, f"rasterizer_{name}", rasterizer=name, bench_schedule=False)
+                for name in ("torch", "auto")}
+    chosen = trainers["auto"].pipeline.model._rasterization()
+    assert chosen is fast.rasterization, f"rasterizer auto gave {chosen.__module__} on the CPU"
+    steps: Dict[str, List[Tuple[float, float, float]]] = {name: [] for name in trainers}
+    loads = []
+    # nerfstudio draws the training image from Python's global RNG: each run keeps its own state,
+    # so that both see the same images in the same order (and their losses can be compared)
+    random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    rng = {name: (random.getstate(), torch.get_rng_state()) for name in trainers}
+    for step in range(cfg.iterations):
+        for name, trainer in trainers.items():
+            random.setstate(rng[name][0])
+            torch.set_rng_state(rng[name][1])
+            steps[name].append(_timed_step(trainer, step))
+            rng[name] = (random.getstate(), torch.get_rng_state())
+        loads.append(os.getloadavg()[0])
+        if (step + 1) % 10 == 0:
+            print(f"step {step + 1}/{cfg.iterations}: " + ", ".join(
+                f"{name} {steps[name][-1][0]:.2f} s" for name in trainers), flush=True)
+    skip = min(5, cfg.iterations // 5)  # the first steps: allocator, caches, numba's cache load
+    old, new = steps["torch"][skip:], steps["auto"][skip:]
+    med = lambda rows, i: statistics.median(r[i] for r in rows)  # noqa: E731
+    report = {
+        "config": {k: str(v) for k, v in asdict(cfg).items()},
+        "gaussians": {name: int(t.pipeline.model.num_points) for name, t in trainers.items()},
+        "s_per_iter_wall": {"torch": med(old, 0), "compiled": med(new, 0)},
+        "s_per_iter_cpu": {"torch": med(old, 1), "compiled": med(new, 1)},
+        "speedup_wall_paired_median": statistics.median(o[0] / n[0] for o, n in zip(old, new)),
+        "speedup_cpu_paired_median": statistics.median(o[1] / n[1] for o, n in zip(old, new)),
+        "first_loss": {"torch": steps["torch"][0][2], "compiled": steps["auto"][0][2]},
+        "load_average_median": statistics.median(loads),
+    }
+    size = "full resolution" if cfg.full_resolution else "ns-train's schedule (1/4 resolution first)"
+    print(f"\nmvsa-splatfacto, {cfg.scene} {cfg.views} views {cfg.width}x{cfg.height}, {cfg.iterations} iterations "
+          f"({skip} skipped), {size}, {cfg.threads} threads, load average {report['load_average_median']:.1f}")
+    for key, label in (("torch", "PyTorch rasteriser"), ("compiled", "compiled rasteriser")):
+        print(f"  {label:<20} {report['s_per_iter_wall'][key]:.3f} s/iteration wall, "
+              f"{report['s_per_iter_cpu'][key]:.3f} s CPU")
+    print(f"  speed-up (paired steps, median): {report['speedup_wall_paired_median']:.2f}x wall, "
+          f"{report['speedup_cpu_paired_median']:.2f}x CPU; Gaussians at the end {report['gaussians']}")
+    print(f"  first-step loss: {report['first_loss']['torch']:.6f} (PyTorch) vs {report['first_loss']['compiled']:.6f}")
+    (cfg.out / "bench_train_rasterizers.json").write_text(json.dumps(report, indent=2))
+    return report
 
 
 @torch.no_grad()
@@ -242,4 +329,5 @@ def main(cfg: BenchConfig) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(BenchConfig))
+    config = tyro.cli(BenchConfig)
+    compare_rasterizers(config) if config.compare_rasterizers else main(config)

@@ -51,6 +51,12 @@ def _numpy(x: Tensor) -> np.ndarray:
     return x.detach().contiguous().numpy()
 
 
+def _f64(x: Tensor) -> np.ndarray:
+    """float64 arrays for every kernel: one compiled signature each (a cold numba cache compiles
+    each kernel once, not per dtype), and float64 arithmetic inside anyway."""
+    return x.detach().to(torch.float64).contiguous().numpy()
+
+
 def _set_threads() -> None:
     import numba
 
@@ -75,18 +81,18 @@ class _FusedComposite(torch.autograd.Function):
         from mvsa_splat.raster import fused
 
         C, H, W, D = bins.n_cameras, bins.height, bins.width, features.shape[-1]
-        feats = _numpy(features)
-        colour = np.zeros((C, H, W, D), dtype=feats.dtype)
+        feats = _f64(features)
+        colour = np.zeros((C, H, W, D))
         trans = np.ones((C, H, W))  # float64: the backward divides it back
         last = np.zeros((C, H, W), np.int32)
         with _KERNEL_LOCK:
             _set_threads()
-            params = fused.splat_params(_numpy(means2d), _numpy(conics), _numpy(opacities))  # [M, 8]
+            params = fused.splat_params(_f64(means2d), _f64(conics), _f64(opacities))  # [M, 9]
             fused.composite_forward(bins.offsets, bins.ids, params, feats, W, H, bins.tile_size, bins.tile_width,
                                     bins.n_tiles_cam, colour, trans, last)
         ctx.bins, ctx.arrays, ctx.trans, ctx.last, ctx.abs_sink = bins, (params, feats), trans, last, abs_sink
         ctx.dtype = means2d.dtype
-        return torch.from_numpy(colour), torch.from_numpy(trans).to(features.dtype)
+        return torch.from_numpy(colour).to(features.dtype), torch.from_numpy(trans).to(features.dtype)
 
     @staticmethod
     def backward(ctx, g_colour: Tensor, g_trans: Tensor):
@@ -102,8 +108,7 @@ class _FusedComposite(torch.autograd.Function):
             grads = np.zeros((numba.get_num_threads(), M, fused.N_GRAD + D + 2 * with_abs))
             fused.composite_backward(
                 bins.offsets, bins.ids, *arrays, bins.width, bins.height, bins.tile_size, bins.tile_width,
-                bins.n_tiles_cam, ctx.trans, ctx.last, _numpy(g_colour).astype(np.float64, copy=False),
-                _numpy(g_trans).astype(np.float64, copy=False), grads, with_abs,
+                bins.n_tiles_cam, ctx.trans, ctx.last, _f64(g_colour), _f64(g_trans), grads, with_abs,
             )
         total = torch.from_numpy(grads.sum(0) if grads.shape[0] > 1 else grads[0])  # [M, F] float64
         if with_abs:
@@ -120,11 +125,10 @@ class _FusedProjection(torch.autograd.Function):
         from mvsa_splat.raster import fused_project
 
         C, N = viewmats.shape[0], means.shape[0]
-        arrays = [_numpy(x) for x in (means, quats, scales)]
-        dtype = arrays[0].dtype
-        cams = [_numpy(x).astype(np.float64) for x in (viewmats, Ks)]
-        means2d, conics = np.empty((C, N, 2), dtype), np.empty((C, N, 3), dtype)
-        depths, comps, radii = np.empty((C, N), dtype), np.empty((C, N), dtype), np.empty((C, N), np.int32)
+        arrays = [_f64(x) for x in (means, quats, scales)]
+        cams = [_f64(x) for x in (viewmats, Ks)]
+        means2d, conics = np.empty((C, N, 2)), np.empty((C, N, 3))
+        depths, comps, radii = np.empty((C, N)), np.empty((C, N)), np.empty((C, N), np.int32)
         with _KERNEL_LOCK:
             _set_threads()
             fused_project.project_forward(*arrays, *cams, width, height, eps2d, near, far, radius_clip,
@@ -132,8 +136,9 @@ class _FusedProjection(torch.autograd.Function):
         radii = torch.from_numpy(radii)
         ctx.mark_non_differentiable(radii)
         ctx.arrays, ctx.cams, ctx.size, ctx.eps2d, ctx.radii = arrays, cams, (width, height), eps2d, radii
-        return (torch.from_numpy(means2d), torch.from_numpy(depths), torch.from_numpy(conics),
-                torch.from_numpy(comps), radii)
+        ctx.dtype = means.dtype
+        out = lambda x: torch.from_numpy(x).to(means.dtype)  # noqa: E731
+        return out(means2d), out(depths), out(conics), out(comps), radii
 
     @staticmethod
     def backward(ctx, v_means2d, v_depths, v_conics, v_comps, _):
@@ -141,13 +146,11 @@ class _FusedProjection(torch.autograd.Function):
 
         N = ctx.arrays[0].shape[0]
         grads = [np.zeros((N, k)) for k in (3, 4, 3)]  # float64
-        f64 = lambda x: _numpy(x).astype(np.float64, copy=False)  # noqa: E731
         with _KERNEL_LOCK:
             _set_threads()
             fused_project.project_backward(*ctx.arrays, *ctx.cams, *ctx.size, ctx.eps2d, _numpy(ctx.radii),
-                                           f64(v_means2d), f64(v_depths), f64(v_conics), f64(v_comps), *grads)
-        dtype = torch.from_numpy(ctx.arrays[0][:0]).dtype
-        return (*(torch.from_numpy(g).to(dtype) for g in grads), None, None, None, None, None, None, None, None)
+                                           _f64(v_means2d), _f64(v_depths), _f64(v_conics), _f64(v_comps), *grads)
+        return (*(torch.from_numpy(g).to(ctx.dtype) for g in grads), None, None, None, None, None, None, None, None)
 
 
 def project(means: Tensor, quats: Optional[Tensor], scales: Optional[Tensor], viewmats: Tensor, Ks: Tensor,

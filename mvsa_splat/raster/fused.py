@@ -7,8 +7,8 @@ that would take its transmittance to <= 1e-4. Where the PyTorch path works on ch
 of 256-tile batches (and recomputes each chunk backwards), these loops walk each tile's list once per
 pixel and stop at the tile's last live pixel, as gsplat's CUDA threads do; tiles run in parallel.
 
-Arithmetic is float64 inside whatever the input dtype is, so float32 renders agree with the
-PyTorch path to float32 rounding. The backward pass recovers each transmittance by dividing
+Arrays come in as float64 whatever the render's dtype (one compiled signature per kernel), so
+float32 renders are float64 renders rounded once. The backward pass recovers each transmittance by dividing
 the final one by (1 - alpha) back to front (gsplat's scheme); in float64 that loses ~1e-16 per step.
 Gradients of a Gaussian are summed per tile and added into one buffer per thread, so threads never
 write the same memory.
