@@ -11,6 +11,10 @@ Every configuration runs in a fresh child process so that its peak RSS is its ow
     .venv/bin/python benchmarks/bench_precompute.py
     .venv/bin/python benchmarks/bench_precompute.py --width 640 --height 480 --resolution 640x480 --frames 40
     .venv/bin/python benchmarks/bench_precompute.py --device cuda --configs hero-fp32,hero-bf16
+    # issue 14's figure: the weights-free precompute of a 40-view 640x480 capture, all phases, and the
+    # sweep's accuracy on three matching grids
+    .venv/bin/python benchmarks/bench_precompute.py --width 640 --height 480 --resolution 640x480 --frames 40 \
+        --configs planesweep --no-cache-for "" --no-aspect --sweep-grids 160x120,320x240,640x480
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ if str(REPO) not in sys.path:  # run from a checkout: import this repository's p
     sys.path.insert(0, str(REPO))
 
 from parity_weights import parity_checkpoint  # noqa: E402  (beside this script)
+
+from mvsa_splat.precompute.phases import phase_table  # noqa: E402
 
 
 def _rss_bytes() -> int:
@@ -63,9 +69,55 @@ class PeakRSS:
         self.peak = max(self.peak, _rss_bytes())
 
 
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "unknown")
+    except OSError:
+        return "unknown"
+
+
+def sweep_grid_accuracy(spec: dict) -> dict:
+    """Depth error of PlaneSweep.predict matching on ``spec['grid']`` (every 8th frame, capture size)."""
+    import numpy as np
+    import torch
+
+    from mvsa.frames import select_sources, translation_unit
+    from mvsa.planesweep import PlaneSweep, PlaneSweepConfig
+    from mvsa_splat.captures import load_capture
+    from mvsa_splat.precompute.estimator import read_frame_image
+
+    capture = load_capture(spec["capture"])
+    poses = capture.world_T_cams()
+    scale = translation_unit(poses)
+    width, height = (int(v) for v in spec["grid"].split("x"))
+    sweep = PlaneSweep(PlaneSweepConfig(max_working_pixels=width * height))
+    errors, cpu = [], 0.0
+    refs = range(0, len(capture.frames), 8)
+    for ref in refs:
+        srcs = select_sources(poses, ref, num_sources=spec["num_sources"], mode="scale_free", translation_scale=scale)
+        images = [torch.from_numpy(read_frame_image(capture, i)[0]) for i in [ref, *srcs]]
+        frame = capture.frames[ref]
+        c0 = time.process_time()
+        pred = sweep.predict(images[0], torch.stack(images[1:]), torch.from_numpy(frame.K).float(),
+                             torch.from_numpy(frame.world_T_cam).float(), torch.from_numpy(poses[srcs]).float(),
+                             src_K=torch.from_numpy(np.stack([capture.frames[s].K for s in srcs])).float())
+        cpu += time.process_time() - c0
+        true = capture.ground_truth.load_depth(frame.stem)
+        valid = true > 0
+        errors.append(np.abs(pred.depth.numpy()[valid] - true[valid]) / true[valid])
+    errors = np.concatenate(errors)
+    return {"median": float(np.median(errors)), "mean": float(errors.mean()), "inliers": float((errors < 0.03).mean()),
+            "cpu_s": cpu / len(refs)}
+
+
 def child(spec: dict) -> dict:
     """One configuration, in this (fresh) process."""
     import torch
+
+    if spec["name"] == "sweep-grid":
+        torch.set_num_threads(spec["threads"])
+        return sweep_grid_accuracy(spec)
 
     from mvsa_splat.precompute.run import PrecomputeConfig, model_resolution, run_precompute
 
@@ -87,9 +139,13 @@ def child(spec: dict) -> dict:
         device=spec["device"], precision=spec["precision"], batch_size=spec["batch_size"],
         frames=f"0:{spec['frames']}", overwrite=True, cache_mb=spec["cache_mb"], progress=False,
     )
+    import resource
+
     rss_before = _rss_bytes()
+    usage0 = resource.getrusage(resource.RUSAGE_SELF)
     with PeakRSS() as peak:
         summary = run_precompute(config, model=model, model_info=info)
+    usage = resource.getrusage(resource.RUSAGE_SELF)
     result = {
         "frames": summary.frames,
         "depth_s": summary.seconds["depth"],
@@ -101,6 +157,10 @@ def child(spec: dict) -> dict:
         "rss_before_gb": rss_before / 2**30,
         "peak_rss_gb": peak.peak / 2**30,
         "cache": summary.cache,
+        "phases": summary.phases,
+        "user_s": usage.ru_utime - usage0.ru_utime,
+        "sys_s": usage.ru_stime - usage0.ru_stime,
+        "precision": json.loads(Path(spec["output"], "mvsa_index.json").read_text())["settings"]["precision"],
     }
     if spec.get("ground_truth"):
         result.update(_accuracy(Path(spec["capture"]), Path(spec["output"])))
@@ -113,8 +173,9 @@ def _accuracy(capture: Path, output: Path) -> dict:
     from mvsa_splat.precompute.maps_folder import MapsFolder
 
     maps = MapsFolder(output)
+    index = maps.read_index()
     errors, confident = [], []
-    for stem in maps.read_index()["frames"]:
+    for stem in index["frames"]:
         depth = maps.load_depth(stem)
         conf = maps.load_confidence(stem, depth.shape)
         true = np.load(capture / "ground_truth" / "depth" / f"{stem}.npy")
@@ -162,6 +223,9 @@ def main() -> None:
     parser.add_argument("--aspect-capture", default="320x180", help="size of the 16:9 capture")
     parser.add_argument("--aspect-keep", default="224x128", help="budget of the keep-aspect run")
     parser.add_argument("--aspect-squash", default="192x160", help="4:3 size the squashed run uses (as the official 640x480)")
+    parser.add_argument("--sweep-grids", default="",
+                        help="also the plane sweep's accuracy on these matching grids, e.g. 160x120,320x240,640x480 "
+                             "(PlaneSweep.predict on every 8th frame at the capture's size)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/mvsa_bench_precompute"))
@@ -171,6 +235,7 @@ def main() -> None:
         print(json.dumps(child(json.loads(args.child))))
         return
 
+    load_before = f"{os.getloadavg()[0]:.2f}"
     args.workdir.mkdir(parents=True, exist_ok=True)
     capture = _synth(args.workdir / f"room_{args.views}_{args.width}x{args.height}", args.views, args.width, args.height)
     base = dict(capture=str(capture), image_w=args.width, image_h=args.height, resolution=args.resolution,
@@ -196,12 +261,19 @@ def main() -> None:
 
     print(f"\n## precompute, {base['frames']} frames of a {args.views}-view {args.width}x{args.height} room, "
           f"model input budget {args.resolution}, {args.num_sources} sources, {args.device}, {args.threads} threads")
-    print("| config | cache | depth frames/s | run frames/s | depth CPU s/frame | peak RSS GB | abs-rel (confident) |")
-    print("|---|---|---|---|---|---|---|")
+    print(f"CPU: {_cpu_model()}; load average before the runs {load_before}, after {os.getloadavg()[0]:.2f} "
+          f"(other jobs share the cores when it is above 0)")
+    print("| config | precision | cache | run s/frame | depth frames/s | run frames/s | depth CPU s/frame | "
+          "system / user time | peak RSS GB | abs-rel (confident) |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name, cache_mb, r in runs:
         acc = f"{r['abs_rel_median']:.4f} ({r['abs_rel_confident_median']:.4f})" if "abs_rel_median" in r else "-"
-        print(f"| {name} | {'on' if cache_mb else 'off'} | {r['depth_fps']:.3f} | {r['total_fps']:.3f} | "
-              f"{r['depth_cpu_s'] / r['frames']:.2f} | {r['peak_rss_gb']:.2f} | {acc} |")
+        print(f"| {name} | {r['precision']} | {'on' if cache_mb else 'off'} | {r['total_s'] / r['frames']:.3f} | "
+              f"{r['depth_fps']:.3f} | {r['total_fps']:.3f} | {r['depth_cpu_s'] / r['frames']:.2f} | "
+              f"{r['sys_s'] / max(r['user_s'], 1e-9):.1%} | {r['peak_rss_gb']:.2f} | {acc} |")
+    for name, cache_mb, r in runs:
+        print(f"\nphases of {name} (cache {'on' if cache_mb else 'off'}), as `mvsa_splat precompute` prints them:")
+        print(phase_table(r["phases"], r["total_s"]))
     by_key = {(n, c): r for n, c, r in runs}
     for name in args.no_cache_for.split(","):
         if (name, 2048) in by_key and (name, 0) in by_key:
@@ -209,6 +281,15 @@ def main() -> None:
             print(f"feature cache gain, {name}: depth phase {off['depth_s'] / on['depth_s']:.2f}x faster (wall), "
                   f"{off['depth_cpu_s'] / on['depth_cpu_s']:.2f}x less CPU time with the cache "
                   f"(CPU time is the steadier figure on a shared machine)")
+
+    if args.sweep_grids:
+        print(f"\n## plane sweep matching grid: {args.views}-view {args.width}x{args.height} room, every 8th frame, "
+              f"{args.num_sources} sources")
+        print("| matching grid | abs-rel median | abs-rel mean | inliers < 3 % | CPU s/frame |")
+        print("|---|---|---|---|---|")
+        for grid in args.sweep_grids.split(","):
+            r = _run_child(dict(base, name="sweep-grid", grid=grid))
+            print(f"| {grid} | {r['median']:.4f} | {r['mean']:.4f} | {r['inliers']:.3f} | {r['cpu_s']:.2f} |", flush=True)
 
     if args.aspect:
         wide_w, wide_h = (int(v) for v in args.aspect_capture.split("x"))

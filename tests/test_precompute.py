@@ -570,3 +570,21 @@ def test_restart_after_a_killed_rank_redoes_only_unfinished_frames(room, tmp_pat
     assert len(index["frames"]) == 8 and all(e["status"] == "done" for e in index["frames"].values())
     for stem, mtime in finished.items():  # finished frames were not computed again
         assert MapsFolder(output).path("depth", stem).stat().st_mtime_ns == mtime
+
+
+def test_run_reports_phases_and_empties_the_cache(room, room_run):
+    from mvsa_splat.precompute.phases import phase_table
+
+    output, first, second = room_run
+    index = json.loads((output / pio.INDEX_NAME).read_text())
+    phases = index["run"]["summary"]["phases"]
+    assert {"load images", "predict", "normals", "write maps", "confidence", "preview"} <= set(phases)
+    assert all(p["s"] >= 0 and p["cpu_s"] >= 0 for p in phases.values())
+    assert sum(p["s"] for p in phases.values()) <= index["run"]["summary"]["seconds"]["total"]
+    table = phase_table(second.phases, second.seconds["total"])
+    assert "predict" in table and "other (set-up, ...)" in table
+    assert index["settings"]["precision"] == "fp32"  # no network: auto is fp32
+    assert index["settings"]["sweep_working_pixels"] == 96 * 128  # the model grid, below 160x120
+    for summary in (first, second):  # every frame left the cache after its last use
+        assert summary.cache["entries"] == 0 and summary.cache["bytes"] == 0
+
