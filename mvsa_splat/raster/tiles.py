@@ -1,5 +1,9 @@
 """A tile-based, pure-PyTorch, differentiable 3D Gaussian-splat rasteriser for the CPU.
 
+This is the portable path (any torch device, no compiler). On a CPU where numba works,
+`mvsa_splat.raster.fast.rasterization` runs the same rules with compiled projection and
+compositing (4-8x faster, tested against this one); `select.get_rasterization` picks it.
+
 `rasterization(...)` has the signature and the returns of `gsplat.rasterization` (gsplat 1.4.0)
 for pinhole cameras, so Splatfacto and gsplat's densification strategies run on it unchanged:
 SH or N-D colour features (extra channels such as normals render in the same call), render
