@@ -40,7 +40,7 @@ def sweep_scores(
     k = min(top_k, num_src)
     threads = max(1, min(threads, num_planes))
     for t in nb.prange(threads):
-        tops = np.empty((k, height, width), np.float32)
+        tops = np.empty((height, width, k), np.float32)  # per pixel, the best k so far, sorted
         ring = np.zeros((size, 3, width), np.float64)  # horizontal window sums of the last rows
         seen = np.zeros((size, width), np.bool_)  # the plane point is in front of and inside the source
         colsum = np.zeros((3, width), np.float64)
@@ -72,12 +72,12 @@ def sweep_scores(
                     y = yy - pad
                     if y >= 0:
                         _ncc_row(colsum, mean_r[y], var_r[y], inv_count[y], seen[y % size], variance_eps,
-                                 tops[:, y])
+                                 tops[y])
             for y in range(height):
                 for x in range(width):
-                    total = tops[0, y, x]
+                    total = tops[y, x, 0]
                     for j in range(1, k):
-                        total += tops[j, y, x]
+                        total += tops[y, x, j]
                     out[d, y, x] = total / k
 
 
@@ -136,8 +136,8 @@ def _window_row(warped, warped_sq, warped_ref, width, size, out) -> None:
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _ncc_row(colsum, mean_r, var_r, inv_count, seen, variance_eps, tops) -> None:
-    """NCC of one output row, inserted into the sorted top-k rows ``tops`` [k, w]."""
-    k, width = tops.shape
+    """NCC of one output row, inserted into the sorted top-k of each pixel, ``tops`` [w, k]."""
+    width, k = tops.shape
     for x in range(width):
         if seen[x]:
             mean_s = colsum[0, x] * inv_count[x]
@@ -145,6 +145,7 @@ def _ncc_row(colsum, mean_r, var_r, inv_count, seen, variance_eps, tops) -> None
             ncc = np.float32((colsum[2, x] * inv_count[x] - mean_s * mean_r[x]) / math.sqrt(var_s * var_r[x]))
         else:
             ncc = np.float32(-1.0)
-        for j in range(k):  # insertion: the largest k stay, in order
-            if ncc > tops[j, x]:
-                ncc, tops[j, x] = tops[j, x], ncc
+        for j in range(k):  # insertion without branches: the largest k stay, in order
+            best = tops[x, j]
+            tops[x, j] = max(best, ncc)
+            ncc = min(best, ncc)
