@@ -37,7 +37,7 @@ import torch.nn.functional as F
 
 from mvsa.camera import camera_rays, resize_intrinsics
 from mvsa.classical_planes import fit_planes, plane_inverse_depth
-from mvsa.classical_select import candidate_table, colour_cost, select_depth
+from mvsa.classical_select import candidate_table, colour_cost, depth_warp, select_depth
 from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
 from mvsa.inputs import images_channels_first
 from mvsa.planesweep import PlaneSweep, PlaneSweepConfig, PlaneSweepInputError
@@ -184,7 +184,13 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
     for _ in range(len(thetas), config.planes_per_segment):  # every round has its S slots
         thetas.append(torch.zeros_like(thetas[0]))
         supports.append(torch.zeros_like(supports[0]))
-    planes = propagate_labels(seeds, segments)
+    # one plane: the whole segment takes it; several: each pixel the plane of its geodesically nearest inlier
+    rounds = torch.stack(supports) > 0  # [R, S]
+    several = rounds.sum(0) > 1
+    single = (segments >= 0) & ~several[segments.clamp_min(0)] & rounds[0][segments.clamp_min(0)]
+    region = torch.where(several[segments.clamp_min(0)] & (segments >= 0), segments, torch.full_like(segments, -1))
+    planes = propagate_labels(torch.where(region >= 0, seeds, torch.full_like(seeds, -1)), region)
+    planes = torch.where(single, segments, torch.where(region >= 0, planes, torch.full_like(planes, -1)))
     return torch.cat(thetas), torch.cat(supports), torch.where(segments >= 0, planes, torch.full_like(planes, -1))
 
 
@@ -223,10 +229,11 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[st
         per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))
         slots += list(per_pixel.permute(2, 0, 1))
     sweep = inputs.sweep_depth.double()
+    warp = depth_warp(inputs.K, inputs.src_K, inputs.world_T_cam, inputs.src_world_T_cam, h, w,
+                      float(sweep[sweep > 0].median()) if bool((sweep > 0).any()) else 1.0)
     depths = [plane_depth(planes) for planes in slots] + [sweep]
     costs = torch.stack([
-        colour_cost(inputs.image, inputs.src_images, inputs.K, inputs.src_K, inputs.world_T_cam,
-                    inputs.src_world_T_cam, depth, config.cost_truncation, config.cost_top_k)
+        colour_cost(inputs.image, inputs.src_images, warp, depth, config.cost_truncation, config.cost_top_k)
         for depth in depths
     ])  # [K, h, w]
     num_segments = max(int(segments.max()) + 1, 1)

@@ -22,9 +22,10 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from mvsa.geometry import reproject_depth, sample_image
+from mvsa.camera import camera_rays
+from mvsa.geometry import sample_image
 
-__all__ = ["candidate_table", "colour_cost", "select_depth"]
+__all__ = ["candidate_table", "colour_cost", "depth_warp", "select_depth"]
 
 
 def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int, max_neighbours: int,
@@ -69,19 +70,34 @@ def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int,
     return table
 
 
-def colour_cost(image: torch.Tensor, src_images: torch.Tensor, K: torch.Tensor, src_K: torch.Tensor,
-                world_T_cam: torch.Tensor, src_world_T_cam: torch.Tensor, depth: torch.Tensor,
-                truncation: float, top_k: int) -> torch.Tensor:
+def depth_warp(K: torch.Tensor, src_K: torch.Tensor, world_T_cam: torch.Tensor, src_world_T_cam: torch.Tensor,
+               height: int, width: int, unit: float) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The depth-independent parts of reference-to-source warping, computed once per view:
+    ``p_src ~ (depth / unit) * A + b / unit`` (homogeneous +0.5 source pixels; A [M, h, w, 3], b / unit [M, 3],
+    float32). Dividing by a scene ``unit`` (e.g. the median depth) keeps float32 warps identical for a
+    scene x37, so ties break the same way at any scale."""
+    f64 = torch.float64
+    src_T_ref = torch.linalg.inv(src_world_T_cam.to(f64)) @ world_T_cam.to(f64)[None]  # [M, 4, 4]
+    rays = camera_rays(K.to(f64), height, width)  # [h, w, 3], z = 1
+    KR = src_K.to(f64) @ src_T_ref[:, :3, :3]  # [M, 3, 3]
+    A = torch.einsum("mij,hwj->mhwi", KR, rays)
+    b = (src_K.to(f64) @ src_T_ref[:, :3, 3:])[..., 0] / unit
+    return A.float(), b.float(), unit
+
+
+def colour_cost(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch.Tensor, torch.Tensor, float],
+                depth: torch.Tensor, truncation: float, top_k: int) -> torch.Tensor:
     """[h, w] photometric cost of a depth map: per source the max-channel |colour difference| truncated at
     ``truncation``, mean of the ``top_k`` lowest among the sources that see the point; NaN where none sees
-    it, inf where the depth is invalid."""
-    f64 = torch.float64
+    it, inf where the depth is invalid. ``warp`` from :func:`depth_warp`."""
     num_src = src_images.shape[0]
     valid = depth > 0
-    safe = torch.where(valid, depth, torch.ones_like(depth)).to(f64)
-    uv, z = reproject_depth(safe[None].expand(num_src, -1, -1), K.to(f64), world_T_cam.to(f64)[None].expand(num_src, 4, 4),
-                            src_K.to(f64), src_world_T_cam.to(f64))  # [M, h, w, 2], [M, h, w]
-    warped, inside = sample_image(src_images, uv.float())  # [M, 3, h, w], [M, h, w]
+    A, b, unit = warp
+    safe = (torch.where(valid, depth, torch.full_like(depth, unit)).double() / unit).float()
+    p = safe[None, ..., None] * A + b[:, None, None, :]  # [M, h, w, 3]
+    z = p[..., 2]
+    uv = p[..., :2] / torch.where(z > 1e-9, z, torch.ones_like(z))[..., None]
+    warped, inside = sample_image(src_images, uv)  # [M, 3, h, w], [M, h, w]
     diff = (warped - image[None]).abs().amax(1).clamp_max(truncation)  # [M, h, w]
     # a source that does not see the point says nothing about it: leave it out of the best top_k
     seen = inside & (z > 0)
