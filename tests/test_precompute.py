@@ -577,10 +577,11 @@ def test_run_reports_phases_and_empties_the_cache(room, room_run):
 
     output, first, second = room_run
     index = json.loads((output / pio.INDEX_NAME).read_text())
-    phases = index["run"]["summary"]["phases"]
+    assert "phases" in index["run"]["summary"]  # the last run's (a later test may have rerun the folder)
+    phases = second.phases  # what the second run wrote there
     assert {"load images", "predict", "normals", "write maps", "confidence", "preview"} <= set(phases)
     assert all(p["s"] >= 0 and p["cpu_s"] >= 0 for p in phases.values())
-    assert sum(p["s"] for p in phases.values()) <= index["run"]["summary"]["seconds"]["total"]
+    assert sum(p["s"] for p in phases.values()) <= second.seconds["total"]
     table = phase_table(second.phases, second.seconds["total"])
     assert "predict" in table and "other (set-up, ...)" in table
     assert index["settings"]["precision"] == "fp32"  # no network: auto is fp32
