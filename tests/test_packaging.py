@@ -11,7 +11,7 @@ from mvsa_splat.cli import SUBCOMMANDS
 
 # The subcommands README's command table documents, written out here: taken from SUBCOMMANDS itself, a
 # subcommand dropped from the CLI would also drop out of the test.
-DOCUMENTED_SUBCOMMANDS = ("synth", "precompute", "mesh", "compare", "train-mvsa", "demo")
+DOCUMENTED_SUBCOMMANDS = ("synth", "precompute", "mesh", "compare", "train-mvsa", "eval-depth", "demo")
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
