@@ -1,8 +1,9 @@
 """MVSASplatfactoModel: Splatfacto regularised by MVSA depths and normals, trainable on a CPU.
 
 What it changes in nerfstudio's SplatfactoModel (1.1.5, gsplat 1.4):
-- rasterises with gsplat on CUDA and with ``mvsa_splat.raster.tiles`` (the same signature, pure
-  PyTorch, tile-based) elsewhere (``--pipeline.model.rasterizer``);
+- rasterises with gsplat on CUDA, with ``mvsa_splat.raster.fast`` (numba kernels) on a CPU and with
+  ``mvsa_splat.raster.tiles`` (pure PyTorch) where numba is unavailable — one signature
+  (``--pipeline.model.rasterizer``);
 - does itself what Splatfacto hard-codes with ``.cuda()`` (seed-point colours, intrinsics), in this
   subclass only, and builds the view matrix without ``torch.compile`` (slow to compile on CPUs);
 - renders colour, expected depth (``RGB+ED``), the Gaussian normals (shortest scale axis,
@@ -82,8 +83,9 @@ class MVSASplatfactoModelConfig(SplatfactoModelConfig):
     regularise: bool = True
     """Use the MVSA priors. False = plain Splatfacto (same rasteriser), for comparisons."""
     rasterizer: Literal["auto", "gsplat", "torch"] = "auto"
-    """auto: gsplat's CUDA rasteriser on a CUDA device where its backend builds and renders, the
-    pure-PyTorch tile rasteriser elsewhere (mvsa_splat.raster.select); gsplat / torch: that one."""
+    """auto: gsplat's CUDA rasteriser on a CUDA device where its backend builds and renders, the compiled
+    (numba) tile rasteriser on a CPU, the pure-PyTorch one elsewhere (mvsa_splat.raster.select);
+    gsplat / torch: that one."""
     depth: losses.DepthTermConfig = field(default_factory=losses.loss_default("depth"))
     """Depth term between the rendered surface depth (--pipeline.model.surface-depth) and the MVSA depth."""
     normal: losses.TermConfig = field(default_factory=losses.loss_default("normal"))
