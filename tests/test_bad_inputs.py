@@ -422,6 +422,16 @@ def test_mesh_from_depths_names_a_corrupt_map_and_index(capture):
     assert code != 0 and "mvsa_index.json: not an mvsa index" in out and one_line(out), out
 
 
+def test_mesh_from_depths_blames_a_depth_of_another_aspect_not_the_confidence(capture):
+    from mvsa_splat.meshing.extract import main
+
+    bad = capture / "mvsa" / "depth" / f"{npy_stems(capture)[0]}.npy"
+    np.save(bad, np.ones((50, 60), np.float32))
+    code, out = run_cli(main, ["--from-depths", capture / "mvsa"])
+    assert code != 0 and one_line(out), out
+    assert str(bad) in out and "aspect" in out and "confidence" not in out, out
+
+
 def test_compare_checks_the_report_folder_before_comparing(capture, tmp_path):
     from mvsa_splat.meshing.compare import main
 

@@ -356,6 +356,13 @@ def params_dict(params: FusionParams) -> dict:
     return asdict(params)
 
 
+def same_aspect(map_hw: tuple[int, ...], image_hw: tuple[int, int]) -> bool:
+    """Whether a map of (h, w) can be a resized image of (H, W): the aspect ratios agree to within the
+    one-pixel rounding a resize to a multiple of the network's stride can cause."""
+    (h, w), (H, W) = map_hw[:2], image_hw
+    return abs(h * W - w * H) <= max(H, W)
+
+
 def iter_precomputed_views(
     capture,
     mvsa_dir: str | Path | None = None,
@@ -389,6 +396,11 @@ def iter_precomputed_views(
         if not maps.has("depth", frame.stem):
             continue
         depth = maps.load_depth(frame.stem)  # [H, W]
+        if not same_aspect(depth.shape, (frame.height, frame.width)):
+            raise FusionError(
+                f"{maps.path('depth', frame.stem)}: depth is {depth.shape[1]}x{depth.shape[0]} but the image "
+                f"{frame.image_path.name} is {frame.width}x{frame.height} (another aspect ratio), so it is not this "
+                f"frame's map; rerun `mvsa_splat precompute --data {capture.root}` (it redoes maps that do not fit)")
         confidence = maps.load_confidence(frame.stem, depth.shape)  # [H, W] or None
         if confidence is not None and min_confidence > 0:
             depth = np.where(confidence >= min_confidence, depth, 0.0).astype(np.float32)
