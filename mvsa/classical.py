@@ -14,7 +14,7 @@ edges with planar priors, in the spirit of ACMP's planar priors from confident p
    plane of the geodesically nearest inlier of its segment). A planted wrong confident point is an
    outlier of its face's plane and does not spread;
 4. **re-scoring** (:mod:`mvsa.classical_select`): each pixel chooses among its segment's planes,
-   its neighbours' planes and the sweep's depth by a multi-view photometric cost aggregated over the
+   its neighbours' planes (all of them, each neighbour's first plane first) and the sweep's depth by a multi-view photometric cost aggregated over the
    whole segment and over a window; ties (uniform faces) go to the planes, clearly better matches
    (textured, non-planar detail) to the sweep.
 
@@ -63,7 +63,13 @@ class ClassicalConfig:
     """Gaussian sigma (completion pixels) applied before comparing colours (faint texture, noise)."""
     seed_band: int = 2
     """Only confident pixels within this many completion pixels of an image edge seed the planes: further
-    inside a weak face the sweep's window only sees the edge and copies its depth (foreground fattening)."""
+    inside a weak face the sweep's window only sees the edge and copies its depth (foreground fattening).
+    Room/none 12 views 320x240, frames 0/4/8: pixels within 3 % with 1 px 58.6 %, with 2 px 49.0 % (best plane
+    per segment 61.0 vs 59.3 %), but with 1 px a planted wrong edge depth keeps its value on 45 % of its pixels
+    (29 % with 2 px; tests/test_classical.py), and 1 px is not measured on the other scenes yet."""
+    cost_band: int = 2
+    """The selection's segment cost is averaged over the pixels within this many completion pixels of an
+    image edge (where a wrong plane moves the face's outline off the face in the other views)."""
     min_segment_fraction: float = 0.0004
     """Segments smaller than this fraction of the completion grid get no plane (they keep the sweep)."""
     plane_threshold: float = 0.01
@@ -132,8 +138,9 @@ def segment_image(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
     return segments
 
 
-def near_edge(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
-    """[h, w] bool: within ``seed_band`` pixels of a colour step of at least ``edge_threshold``."""
+def near_edge(image: torch.Tensor, config: ClassicalConfig, band: int | None = None) -> torch.Tensor:
+    """[h, w] bool: within ``band`` (default ``seed_band``) pixels of a colour step of at least ``edge_threshold``."""
+    band = config.seed_band if band is None else band
     right, down = neighbour_links(image, config.edge_threshold, 0.0)
     h, w = image.shape[-2:]
     edge = torch.zeros(h, w, dtype=torch.bool, device=image.device)
@@ -141,8 +148,8 @@ def near_edge(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
     edge[:, :-1] |= ~right
     edge[1:] |= ~down
     edge[:-1] |= ~down
-    size = 2 * config.seed_band + 1
-    return F.max_pool2d(edge[None, None].float(), size, stride=1, padding=config.seed_band)[0, 0] > 0
+    size = 2 * band + 1
+    return F.max_pool2d(edge[None, None].float(), size, stride=1, padding=band)[0, 0] > 0
 
 
 def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor, confident: torch.Tensor,
@@ -239,7 +246,8 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[st
     num_segments = max(int(segments.max()) + 1, 1)
     foreign = torch.stack([(planes >= 0) & (planes % num_segments != segments) for planes in slots]
                           + [torch.zeros_like(segments, dtype=torch.bool)])
-    choice = select_depth(costs + config.neighbour_penalty * foreign, segments, band, config.cost_window,
+    cost_band = band if config.cost_band == config.seed_band else near_edge(inputs.image, config, config.cost_band)
+    choice = select_depth(costs + config.neighbour_penalty * foreign, segments, cost_band, config.cost_window,
                           len(depths) - 1, config.sweep_penalty, config.cost_truncation)
     depth = torch.stack(depths).gather(0, choice[None])[0]
     planes = torch.stack(slots + [torch.full_like(propagated, -1)]).gather(0, choice[None])[0]

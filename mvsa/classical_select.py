@@ -1,7 +1,7 @@
 """Choosing each pixel's depth among plane hypotheses and the sweep, for :mod:`mvsa.classical`.
 
 Every pixel has a few *candidate* depths (``K`` slots): the plane its segment's nearest inlier
-gave it, each plane fitted in its own segment, the first plane of each adjacent segment (a wall
+gave it, each plane fitted in its own segment, the planes of each adjacent segment (a wall
 that continues behind an object, a face whose own fit failed) and the sweep's depth. Each slot is a
 depth map; each is scored with the same multi-view photometric cost (truncated colour difference to
 the sources, mean of the best ``top_k`` sources that see the point, so occluded sources do not count),
@@ -30,10 +30,11 @@ __all__ = ["candidate_table", "colour_cost", "depth_warp", "select_depth"]
 
 def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int, max_neighbours: int,
                     offsets: tuple[int, ...] = (2, 5)) -> torch.Tensor:
-    """[S, C] plane ids (round * S + segment; -1 = none): the segment's own planes, then its neighbours' first planes.
+    """[S, C] plane ids (round * S + segment; -1 = none): the segment's own planes, then its neighbours' planes.
 
     ``plane_ok`` [rounds * S] bool; ``segments`` [h, w] (-1 = none). Neighbours are segments met at
-    ``offsets`` pixels to the right or below, ordered by how often (the length of the shared edge).
+    ``offsets`` pixels to the right or below, ordered by how often (the length of the shared edge) times
+    (rounds - round): a neighbour's first plane before its later ones.
     """
     device = segments.device
     num_segments = plane_ok.numel() // rounds
@@ -52,10 +53,11 @@ def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int,
         pairs = torch.cat(pairs)
         keys, counts = torch.unique(pairs[:, 0] * num_segments + pairs[:, 1], return_counts=True)
         a, b = keys // num_segments, keys % num_segments
-        ok = plane_ok[b]  # the neighbour's first plane (round 0 id = segment id)
-        entries_seg.append(a[ok])
-        entries_plane.append(b[ok])
-        entries_prio.append(counts[ok])
+        for r in range(rounds):  # every plane of the neighbour, its first plane first
+            ok = plane_ok[r * num_segments + b]
+            entries_seg.append(a[ok])
+            entries_plane.append(r * num_segments + b[ok])
+            entries_prio.append(counts[ok] * (rounds - r))
     seg_e, plane_e, prio_e = torch.cat(entries_seg), torch.cat(entries_plane), torch.cat(entries_prio)
     order = torch.argsort(prio_e, descending=True, stable=True)
     order = order[torch.argsort(seg_e[order], stable=True)]
