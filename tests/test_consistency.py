@@ -13,6 +13,7 @@ from mvsa_splat.meshing.consistency import (
     ConsistencySettings,
     filter_consistent,
     prior_where_agreeing,
+    prior_where_dropped,
     surface_fusion_params,
 )
 from mvsa_splat.meshing.fusion import DepthView
@@ -120,6 +121,17 @@ def test_prior_replaces_the_splat_only_where_they_agree():
     assert used == 1
     with pytest.raises(ValueError, match="resize the prior"):
         prior_where_agreeing(splat, prior[:, :3], 0.02)
+
+
+def test_prior_fills_only_the_pixels_the_splat_filters_dropped():
+    splat = np.array([[2.0, 0.0, 0.0, 3.0]], np.float32)  # pixels 1 and 2 dropped (spread / alpha), 3 kept
+    dropped = np.array([[False, True, True, False]])
+    prior = np.array([[2.5, 2.2, 0.0, 3.3]], np.float32)  # no prior at pixel 2
+    fused, used = prior_where_dropped(splat, dropped, prior)
+    np.testing.assert_allclose(fused, [[2.0, 2.2, 0.0, 3.0]])  # kept pixels stay the splat's, even where they differ
+    assert used == 1
+    with pytest.raises(ValueError, match="differ in size"):
+        prior_where_dropped(splat, dropped[:, :3], prior)
 
 
 def test_bad_settings_are_named():

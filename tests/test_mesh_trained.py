@@ -9,6 +9,7 @@ float rounding differences between the two runs chaotically, which is not what i
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -92,7 +93,10 @@ def test_mesh_of_a_trained_model_has_the_seen_surface_area(trained_mesh):
     assert len(mesh.triangles) > 1000
     _, seen_area = _metrics(capture_root, mesh_path, threshold=0.05)
     area = mesh.get_surface_area()
-    print(f"mesh area {area:.2f}, true surface seen by the cameras {seen_area:.2f}")
+    sidecar = json.loads(Path(f"{mesh_path}.json").read_text())
+    print(f"mesh area {area:.2f}, true surface seen by the cameras {seen_area:.2f}; filters {sidecar['filters']}")
+    # a run trained on maps: pixels where the render is no single surface take the prior's depth
+    assert sidecar["prior"] == "fill" and sidecar["filters"]["removed_by_spread"] > 0
     assert abs(area - seen_area) <= 0.2 * seen_area
 
 

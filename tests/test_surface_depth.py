@@ -230,3 +230,51 @@ def test_inconsistent_seed_shapes_are_refused_naming_the_metadata():
         _seeded_model(SeedShapes(torch.zeros(31, 4), torch.zeros(31, 3)))
     with pytest.raises(ValueError, match=r"mvsa_seed_shapes.*quats must be \[n, 4\] and log_scales \[n, 3\]"):
         _seeded_model(_SeedShapes(torch.zeros(5, 4), torch.zeros(4, 3)))
+
+
+# ----------------------------------------------------------------------------- depth spread
+
+
+def _layers_model(depths: tuple[float, ...], opacity_logits: tuple[float, ...]):
+    """Fronto-parallel layers of flat, wide, overlapping discs at the given z-depths in front of the
+    identity camera (OpenGL: z = -depth), each layer with one opacity; evaluation mode."""
+    from nerfstudio.data.scene_box import SceneBox
+
+    from mvsa_splat.splat.model import MVSASplatfactoModelConfig
+
+    s = torch.linspace(-3.0, 3.0, 21)
+    a, b = torch.meshgrid(s, s, indexing="ij")
+    layers = [torch.stack((a.reshape(-1), b.reshape(-1), torch.full((a.numel(),), -d)), -1) for d in depths]
+    means = torch.cat(layers)  # [L * 441, 3]
+    model = MVSASplatfactoModelConfig(sh_degree=0).setup(
+        scene_box=SceneBox(aabb=torch.tensor([[-8.0] * 3, [8.0] * 3])), num_train_data=1,
+        seed_points=(means, torch.full((means.shape[0], 3), 128.0)),
+    )
+    with torch.no_grad():
+        model.gauss_params["quats"].copy_(torch.tensor([1.0, 0.0, 0.0, 0.0]).expand_as(model.quats))
+        model.gauss_params["scales"].copy_(torch.log(torch.tensor([0.3, 0.3, 0.001])).expand_as(model.scales))
+        logits = torch.cat([torch.full((len(layer), 1), o) for layer, o in zip(layers, opacity_logits)])
+        model.gauss_params["opacities"].copy_(logits)
+    model.eval()
+    return model
+
+
+def test_depth_spread_is_small_on_one_surface_and_measures_a_skin_between_two():
+    """One opaque layer: the Gaussians a ray blends share its depth, spread ~0. A half-transparent
+    layer at depth 3 (its own alpha a, rendered alone) over an opaque one at 6, as at a silhouette that
+    mixes a foreground and a background: weights a and 1 - a, so the spread is
+    sqrt(E[z^2] - E[z]^2) / E[z] with E[z] = 3a + 6(1 - a) — the skin --max-spread removes."""
+    with torch.no_grad():
+        one = _layers_model((3.0,), (6.0,)).get_outputs(_camera())
+        front = _layers_model((3.0,), (-1.5,)).get_outputs(_camera())
+        two = _layers_model((3.0, 6.0), (-1.5, 6.0)).get_outputs(_camera())
+    centre = (slice(HEIGHT // 4, 3 * HEIGHT // 4), slice(WIDTH // 4, 3 * WIDTH // 4))
+    assert one["depth_spread"].shape == (HEIGHT, WIDTH, 1)
+    assert one["accumulation"][centre].min() > 0.99 and one["depth_spread"][centre].max() < 1e-3
+    a = front["accumulation"][centre][..., 0]  # [h, w]
+    assert 0.2 < a.min() and a.max() < 0.9  # half-transparent: both layers weigh
+    mean, mean_sq = 3 * a + 6 * (1 - a), 9 * a + 36 * (1 - a)
+    expected = (mean_sq - mean**2).sqrt() / mean
+    assert two["accumulation"][centre].min() > 0.99
+    torch.testing.assert_close(two["depth_spread"][centre][..., 0], expected, atol=0.01, rtol=0)
+    assert expected.min() > 0.2  # far above the 0.02 default

@@ -142,6 +142,20 @@ def prior_where_agreeing(
     return np.where(agree, prior, depth).astype(np.float32), int(agree.sum())
 
 
+def prior_where_dropped(
+    depth: np.ndarray,  # [H, W] the splat's surface depth after the filters, capture units, 0 = invalid
+    dropped: np.ndarray,  # [H, W] bool: pixels the alpha / spread filters took the splat's depth from
+    prior: np.ndarray,  # [H, W] the prior's depth at the same pixels, capture units, 0 = invalid
+) -> tuple[np.ndarray, int]:
+    """The prior's depth at the pixels where the splat's render is no single surface (``dropped``),
+    the splat's elsewhere; and how many pixels took the prior's."""
+    depth, prior = clean_depth(depth), clean_depth(prior)
+    if depth.shape != prior.shape or dropped.shape != depth.shape:
+        raise ValueError(f"prior depth {prior.shape}, mask {dropped.shape} and rendered depth {depth.shape} differ in size")
+    fill = dropped & (prior > 0)
+    return np.where(fill, prior, depth).astype(np.float32), int(fill.sum())
+
+
 def surface_depths(views: Sequence[DepthView]) -> np.ndarray:
     """The depths that describe the confident surface, over all views (1-D): the valid (already
     filtered) depths, and where a view carries a confidence map only those at >= CONFIDENT."""

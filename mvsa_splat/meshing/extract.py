@@ -12,7 +12,10 @@ From depths (``--from-depths CAPTURE/mvsa``): the precomputed MVSA depth maps (o
 
 Both then keep only real surface before fusing (`mvsa_splat.meshing.consistency`): a pixel survives
 when ``--consistency-views`` of its neighbour views agree with its depth (COLMAP's fusion rule);
-``--prior agree`` fuses the run's MVSA depth where it agrees with the rendered surface; the default
+pixels whose rendered depth spreads along the ray (``--max-spread``: skins between a foreground and
+a background, thick clouds) carry no depth, and with ``--prior fill`` (the default for runs trained on
+maps) take the run's MVSA depth instead; ``--prior agree`` fuses the MVSA depth where it agrees with the
+rendered surface; the default
 voxel size and max depth are measured on the surviving (and, for maps, confident) surface; after
 fusion, connected pieces below ``--min-component`` of the triangles are dropped. The filter needs
 every view at once, so all selected views are held in memory (per view an H x W float32 depth and
@@ -33,7 +36,13 @@ import tyro
 from mvsa.camera import flip_opencv_opengl
 from mvsa_splat.captures.dataparser import dataparser_map
 from mvsa_splat.captures.selection import parse_every
-from mvsa_splat.meshing.consistency import ConsistencySettings, filter_consistent, prior_where_agreeing, surface_fusion_params
+from mvsa_splat.meshing.consistency import (
+    ConsistencySettings,
+    filter_consistent,
+    prior_where_agreeing,
+    prior_where_dropped,
+    surface_fusion_params,
+)
 from mvsa_splat.meshing.fusion import (
     DepthView,
     clean_depth,
@@ -55,6 +64,13 @@ plane-sweep maps: off 0.793 / 0.880 / 0.721, 2 views 0.764 / 0.943 / 0.642 — t
 precision with more recall than it is worth once training keeps the Gaussians on the prior's
 surface. The maps themselves: at the 1 % tolerance it removed 76 % of the oracle maps' pixels and
 cut F@2 % from 0.53 to 0.17 at precision 0.999. Turn it on (2) for renders with floaters."""
+
+
+DEFAULT_MAX_SPREAD = 0.02
+"""--max-spread default. Measured on bench_geometry's objects scene (plane-sweep maps, 600 iterations,
+F@1 % / F@2 %): off 0.867 / 0.947; 0.02 alone 0.872 / 0.932 (precision 0.98 / 0.999, recall lost where
+the splat is thick); 0.02 with --prior fill 0.918 / 0.971 against the maps' own fusion 0.914 / 0.970;
+0.04 with fill 0.909 / 0.971; 0.01 with fill (confidence >= 0.5 only) 0.858 / 0.914."""
 
 
 class MeshError(ValueError):
@@ -84,6 +100,10 @@ class MeshConfig:
     """Which training views to use: ``every:K`` (every K-th view) or ``all``."""
     min_alpha: float = 0.5
     """Rendered pixels whose accumulated opacity is below this carry no depth."""
+    max_spread: float = DEFAULT_MAX_SPREAD
+    """Rendered pixels whose depth spread along the ray (the model's depth_spread: std / mean of the
+    Gaussians' depths it blends) is above this are no single surface and carry no depth (0 = off;
+    models that do not render depth_spread are not filtered)."""
     min_confidence: float = 0.0
     """With --from-depths: drop pixels whose MVSA confidence is below this."""
     consistency_views: int | None = None
@@ -96,12 +116,15 @@ class MeshConfig:
     """Relative depth tolerance of the consistency check."""
     consistency_px: float = 1.0
     """Reprojection tolerance of the consistency check, in pixels (of the coarser of two views)."""
-    prior: Literal["off", "agree"] = "off"
-    """``agree``: where the run's MVSA depth agrees with the rendered surface, fuse the MVSA depth."""
+    prior: Literal["auto", "off", "fill", "agree"] = "auto"
+    """The run's MVSA depths in the mesh. ``fill``: where the alpha / spread filters removed the
+    render's depth, fuse the MVSA depth (the splat where it is one sharp surface, the prior where it is
+    not); ``agree``: where the MVSA depth agrees with the rendered surface, fuse the MVSA depth;
+    ``auto``: fill for runs trained on maps (mvsa-splatfacto), off for runs without (plain Splatfacto)."""
     prior_tol: float = 0.02
     """Relative tolerance within which the MVSA depth counts as agreeing (--prior agree)."""
     prior_maps: Path | None = None
-    """Maps folder for --prior agree (default: the run's --pipeline.datamanager.mvsa-dir, else DATA/mvsa)."""
+    """Maps folder for --prior fill/agree (default: the run's --pipeline.datamanager.mvsa-dir, else DATA/mvsa)."""
     min_component: float = 0.002
     """Drop connected pieces of the mesh with fewer than this fraction of its triangles."""
     min_component_triangles: int = 0
@@ -189,8 +212,10 @@ def _prior_depth(maps: MapsFolder, stem: str, size: tuple[int, int]) -> np.ndarr
 def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dict, filters: dict):
     """Render the training views of a trained model, as views in the capture's frame and units.
 
-    Returns ``(views, priors)``: ``priors`` [H, W] per view (None where a view has no map) with
-    ``--prior agree``, else None. Counts what the alpha mask removed into ``filters``.
+    Returns ``(views, priors, dropped, prior_mode)``: ``priors`` [H, W] per view (None where a view has
+    no map) when the prior is used, else None; ``dropped`` [H, W] bool per view, the pixels the alpha
+    and spread filters removed; ``prior_mode`` what ``--prior`` resolved to. Counts what the filters
+    removed into ``filters``.
     """
     import torch
     from rich.progress import track
@@ -209,21 +234,27 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
     )
     cameras = outputs.cameras
     maps = None
-    if config.prior == "agree":
+    run_maps = getattr(datamanager, "maps", None)
+    trained_on_maps = run_maps is not None and bool(getattr(pipeline.model.config, "regularise", False))
+    mode = config.prior
+    if mode == "auto":  # plain Splatfacto (even on our datamanager, regularise False) gets no prior
+        mode = "fill" if trained_on_maps and not cameras_distorted(cameras) else "off"
+    if mode != "off":
         if cameras_distorted(cameras):
-            raise MeshError(f"{config_path}: --prior agree needs undistorted cameras "
+            raise MeshError(f"{config_path}: --prior {mode} needs undistorted cameras "
                             "(nerfstudio crops distorted images, so the maps do not line up)")
         if config.prior_maps is not None:
             maps = MapsFolder(config.prior_maps)
         else:  # plain Splatfacto's datamanager has no maps: DATA/mvsa
-            maps = getattr(datamanager, "maps", None) or MapsFolder.of_capture(capture.root)
+            maps = run_maps or MapsFolder.of_capture(capture.root)
         if not maps.has_depth_folder():
-            raise MeshError(f"{maps.root}: no depth/ folder for --prior agree; pass --prior-maps or run "
+            raise MeshError(f"{maps.root}: no depth/ folder for --prior {mode}; pass --prior-maps or run "
                             f"`mvsa_splat precompute --data {capture.root}`")
         info.update(prior_maps=str(maps.root))
+    info.update(prior=mode)
     model = pipeline.model
     device = next(model.parameters()).device
-    views, priors, notes, fused_keys = [], [], set(), set()
+    views, priors, dropped, notes, fused_keys = [], [], [], set(), set()
     for index in track(range(0, len(cameras), every), description="rendering views"):
         camera = cameras[index : index + 1].to(device)
         with torch.no_grad():
@@ -233,9 +264,16 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         depth = np.nan_to_num(depth_ns[..., 0].float().cpu().numpy() / scale, nan=0.0, posinf=0.0, neginf=0.0)
         alpha = rendered["accumulation"][..., 0].float().cpu().numpy()
         low_alpha = (depth > 0) & (alpha < config.min_alpha)
+        spread = rendered.get("depth_spread")
+        if config.max_spread > 0 and spread is not None:
+            spread_out = (depth > 0) & ~low_alpha & (spread[..., 0].float().cpu().numpy() > config.max_spread)
+        else:
+            spread_out = np.zeros_like(low_alpha)
         filters["rendered_pixels"] = filters.get("rendered_pixels", 0) + int((depth > 0).sum())
         filters["removed_by_alpha"] = filters.get("removed_by_alpha", 0) + int(low_alpha.sum())
-        depth = np.where(low_alpha, 0.0, depth).astype(np.float32)
+        filters["removed_by_spread"] = filters.get("removed_by_spread", 0) + int(spread_out.sum())
+        dropped.append(low_alpha | spread_out | ~(depth > 0))
+        depth = np.where(low_alpha | spread_out, 0.0, depth).astype(np.float32)
         image = (rendered["rgb"].clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
         K = camera.get_intrinsics_matrices()[0].cpu().numpy().astype(np.float64)  # +0.5 pixel centres
         world_T_cam = capture_from_ns(camera.camera_to_worlds[0].cpu().numpy(), transform, scale)
@@ -243,10 +281,12 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         views.append(DepthView(depth, K, world_T_cam, image, stem))
         if maps is not None:
             priors.append(_prior_depth(maps, stem, depth.shape))
+    if config.max_spread > 0 and "depth_spread" not in rendered:
+        notes.add("the model renders no depth_spread (plain Splatfacto or an older run): --max-spread not applied")
     for note in sorted(notes):
         print(f"mvsa_splat mesh: note: {note}")
     info.update(depth_fused=sorted(fused_keys), notes=sorted(notes))
-    return views, (priors if maps is not None else None)
+    return views, (priors if maps is not None else None), dropped, mode
 
 
 def _cut_confidence(views: list[DepthView], min_confidence: float) -> tuple[list[DepthView], int]:
@@ -264,14 +304,19 @@ def _cut_confidence(views: list[DepthView], min_confidence: float) -> tuple[list
     return cut, removed
 
 
-def _with_prior(views: list[DepthView], priors: list[np.ndarray | None], tolerance: float) -> tuple[list[DepthView], int]:
-    """--prior agree: each view's depth with the prior's where the two agree; how many pixels took it."""
+def _with_prior(views: list[DepthView], priors: list[np.ndarray | None], dropped: list[np.ndarray], mode: str,
+                tolerance: float) -> tuple[list[DepthView], int]:
+    """--prior fill / agree: each view's depth with the prior's where the splat's render was dropped
+    (fill) or where the two agree (agree); how many pixels took it."""
     out, used = [], 0
-    for view, prior in zip(views, priors):
+    for view, prior, hole in zip(views, priors, dropped):
         if prior is None:
             out.append(view)
             continue
-        depth, count = prior_where_agreeing(view.depth, prior, tolerance)
+        if mode == "fill":
+            depth, count = prior_where_dropped(view.depth, hole, prior)
+        else:
+            depth, count = prior_where_agreeing(view.depth, prior, tolerance)
         out.append(replace(view, depth=depth))
         used += count
     return out, used
@@ -323,8 +368,10 @@ def run(config: MeshConfig) -> Path:
         _consistency_views(config), config.consistency_neighbours, config.consistency_tol, config.consistency_px
     )
     consistency.check()
-    if config.prior == "agree" and config.load_config is None:
-        raise MeshError("--prior agree compares a trained model's rendered surface with its maps; it needs --load-config")
+    if config.prior in ("agree", "fill") and config.load_config is None:
+        raise MeshError(f"--prior {config.prior} combines a trained model's rendered surface with its maps; it needs --load-config")
+    if config.max_spread < 0:
+        raise MeshError(f"--max-spread {config.max_spread}: must be >= 0 (0 = off; a relative depth spread, e.g. {DEFAULT_MAX_SPREAD})")
     if config.prior_tol <= 0:
         raise MeshError(f"--prior-tol {config.prior_tol}: must be > 0 (a relative depth tolerance, e.g. 0.02)")
     info: dict = {"method": config.method, "units": "capture units", "frame": "capture world frame"}
@@ -349,16 +396,17 @@ def run(config: MeshConfig) -> Path:
         assert config.load_config is not None
         if metres_per_unit is None:
             metres_per_unit = _metres_per_unit_of_run(config.load_config)
-        views, priors = _rendered_views(config.load_config, every, config, info, filters)
+        views, priors, dropped, prior_mode = _rendered_views(config.load_config, every, config, info, filters)
         info.update(source=f"trained model {config.load_config}", min_alpha=config.min_alpha)
         output = config.output or config.load_config.parent / f"mesh_{config.method}.ply"
 
     views, consistency_stats = filter_consistent(views, consistency)
     filters["removed_by_consistency"] = consistency_stats["removed_pixels"]
     paper_scale = metres_per_unit if config.defaults == "paper" else None
-    params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, paper_scale)
     if priors is not None:
-        views, filters["prior_pixels"] = _with_prior(views, priors, config.prior_tol)
+        views, filters["prior_pixels"] = _with_prior(views, priors, dropped, prior_mode, config.prior_tol)
+    # after the prior's pixels: the defaults describe the surface that is fused
+    params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, paper_scale)
     filters["fused_pixels"] = sum(int((clean_depth(v.depth) > 0).sum()) for v in views)
     print(f"mesh: {len(views)} views, {filters['fused_pixels']} pixels kept ({filters}); voxel {params.voxel_size:.4g}, "
           f"sdf_trunc {params.sdf_trunc:.4g}, max depth {params.max_depth:.4g} (capture units; {params.how})")

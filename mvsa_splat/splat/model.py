@@ -211,7 +211,7 @@ class MVSASplatfactoModel(SplatfactoModel):
         cfg = self.config
         planar = cfg.surface_depth == "planar"
         if not self.training:
-            return RenderNeeds(expected_depth=True, normals=True, planes=planar, surface_depth=True)
+            return RenderNeeds(expected_depth=True, normals=True, planes=planar, surface_depth=True, depth_spread=True)
         active = {t for t in REGULARISER_TERMS if cfg.regularise and self._term_weight(t) > 0}
         surface_depth = bool(active & set(SURFACE_TERMS))
         normals = "normal" in active or ("depth_normal" in active and cfg.depth_normal.temperature > 0)
@@ -248,7 +248,7 @@ class MVSASplatfactoModel(SplatfactoModel):
         return viewmat_from_c2w(camera_to_worlds.to(self.device)), K, width, height
 
     def _colours(self, gaussians: Dict[str, torch.Tensor], viewmat: torch.Tensor, with_normals: bool,
-                 with_planes: bool = False) -> Tuple[torch.Tensor, Optional[int]]:
+                 with_planes: bool = False, with_depth_moments: bool = False) -> Tuple[torch.Tensor, Optional[int]]:
         """(colours, sh_degree) for the rasteriser. Without normals Splatfacto's: the SH coefficients
         [N, K, 3] (sigmoid colours [N, 3] at SH degree 0). With them the colours are evaluated here
         and the Gaussian normals ride along as three more channels, [1, N, 6], so that one pass
@@ -263,7 +263,7 @@ class MVSASplatfactoModel(SplatfactoModel):
         else:
             rgb = evaluate_sh(sh_degree, coeffs, gaussians["means"], viewmat)  # [1, N, 3]
         geometry = (gaussians["means"], gaussians["quats"], gaussians["scales"], viewmat)
-        return colours_with_geometry(rgb, *geometry, with_planes), None  # [1, N, 6 or 7]
+        return colours_with_geometry(rgb, *geometry, with_planes, with_depth_moments), None  # [1, N, 6 to 9]
 
     def _outputs(self, camera: Cameras, render: torch.Tensor, alpha: torch.Tensor, needs: RenderNeeds, K: torch.Tensor) -> Dict:
         """Splatfacto's outputs of render [1, H, W, 3 (+3 normals (+1 plane distance)) (+1 expected
@@ -296,7 +296,7 @@ class MVSASplatfactoModel(SplatfactoModel):
         viewmat, K, width, height = self._camera_matrices(camera)
         self._last_K = K[0]  # the depth-normal term differentiates the depth with it
         needs = self._needed_renders()
-        colours, sh_degree = self._colours(gaussians, viewmat, needs.normals, needs.planes)
+        colours, sh_degree = self._colours(gaussians, viewmat, needs.normals, needs.planes, needs.depth_spread)
         render, alpha, self.info = self._rasterization()(
             means=gaussians["means"], quats=gaussians["quats"], scales=torch.exp(gaussians["scales"]),
             opacities=torch.sigmoid(gaussians["opacities"]).squeeze(-1), colors=colours, viewmats=viewmat, Ks=K,
