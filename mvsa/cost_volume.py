@@ -373,8 +373,15 @@ class DotCostVolume(CostVolume):
 
     def _reduce(self, state, warped, valid, z_eps, points, pix_range, plane_range) -> torch.Tensor:
         n0, n1 = pix_range
-        dots = (warped * state["cur"][:, None, :, None, n0:n1]).sum(dim=2) * valid.to(warped.dtype)  # [B, K, dc, n]
-        return dots.mean(dim=1)
+        B, K, C = warped.shape[:3]
+        cur = state["cur"][:, None, :, None, n0:n1]  # [B, 1, C, 1, n]
+        if torch.is_grad_enabled():
+            dots = (warped * cur).sum(dim=2)
+        else:  # channel by channel into one buffer: 2x faster than a product tensor summed over C
+            dots = warped[:, :, 0] * cur[:, :, 0]  # [B, K, dc, n]
+            for c in range(1, C):
+                dots.addcmul_(warped[:, :, c], cur[:, :, c])
+        return (dots * valid.to(warped.dtype)).mean(dim=1)
 
 
 class ViewAgnosticCostVolume(CostVolume):
@@ -422,9 +429,18 @@ class ViewAgnosticCostVolume(CostVolume):
         per_src_plane = torch.einsum("oc,cbk->obk", w1[:, 2 * f + 11 : 2 * f + 14], pose_meta)[..., None] + (
             w1[:, 2 * f + 2, None, None, None] * planes_meta[None, :, None, :]
         )
+        # A point on a plane is the pixel's ray times a positive depth, so its unit vector (the
+        # reference-ray inputs, 3 of the 46) is per pixel: normalised and folded in here once,
+        # not per (source, plane) sample. ``per_pixel_rows`` stays without it (training's
+        # differentiable reduce in mvsa/training/hooks.py adds the ray share itself).
+        unit_rays = _normalise3(rays_3bn.to(dtype).permute(1, 0, 2))  # [3, B, N]
+        w_ray = w1[:, 2 * f + 5 : 2 * f + 8]  # [32, 3]
+        per_pixel_ray = per_pixel + torch.einsum("oc,cbn->obn", w_ray, unit_rays)  # [32, B, N]
         return {
             "cur": cur,
             "per_pixel_rows": per_pixel.permute(1, 2, 0).contiguous(),  # [B, N, 32]
+            "per_pixel_ray_rows": per_pixel_ray.permute(1, 2, 0).contiguous(),  # [B, N, 32]
+            "unit_rays": unit_rays[:, :, None, None],  # [3, B, 1, 1, N]
             "per_src_plane_rows": per_src_plane.permute(1, 2, 3, 0).contiguous(),  # [B, K, D, 32]
             "src_centres": src_poses[:, :, :3, 3].to(dtype).permute(2, 0, 1)[..., None, None],  # [3, B, K, 1, 1]
             "min": min_b.view(B, 1, 1, 1),
@@ -459,7 +475,7 @@ class ViewAgnosticCostVolume(CostVolume):
         torch.sum(x[:f] * state["cur"][:, :, None, None, n0:n1], dim=0, out=x[f + 2])
         x[f + 2].mul_(mask)
         points = points.permute(1, 0, 2, 3)[:, :, None]  # [3, B, 1, dc, n]
-        cur_rays = _normalise3(points)
+        cur_rays = state["unit_rays"][..., n0:n1]  # [3, B, 1, 1, n]
         src_rays = x[f + 4 : f + 7]
         _normalise3(points - state["src_centres"], out=src_rays)  # [3, B, K, dc, n]
         torch.sum(cur_rays * src_rays, dim=0, out=x[f + 3])  # cosine of two unit rays
@@ -468,11 +484,16 @@ class ViewAgnosticCostVolume(CostVolume):
         # and enters the GEMM as a transposed view.
         widths = self.mlp.widths
         h1 = self._scratch(state, "h1", (B, K, dc, n, widths[1]), warped)
-        torch.add(state["per_pixel_rows"][:, None, None, n0:n1], state["per_src_plane_rows"][:, :, d0:d1, None], out=h1)
-        h1 += torch.einsum("cbdn,oc->bdno", cur_rays[:, :, 0], state["w_cur_ray"])[:, None]  # reference ray's share
+        torch.add(state["per_pixel_ray_rows"][:, None, None, n0:n1], state["per_src_plane_rows"][:, :, d0:d1, None], out=h1)
         h1 = h1.view(S, widths[1])
         torch.addmm(h1, x.view(f + 7, S).t(), state["w_varying"].t(), out=h1)
         F.leaky_relu_(h1, 0.01)
-        out = self.mlp.forward_rows(h1, start_layer=1).view(B, K, dc, n, 2)
-        weights = torch.softmax(out[..., 1], dim=1)
-        return (weights * out[..., 0]).sum(dim=1)  # [B, dc, n]
+        linears = [m for m in self.mlp.net if isinstance(m, nn.Linear)]
+        for layer in linears[1:-1]:
+            h1 = linear_leaky_rows(h1, layer.weight.to(h1.dtype), layer.bias.to(h1.dtype))
+        last = linears[-1]
+        # The 2-wide last layer as [2, C] @ [C, S]: channel-major output (score and weight rows
+        # contiguous for the soft-max), ~2x faster than an [S, 2] GEMM on CPU.
+        out = torch.addmm(last.bias.to(h1.dtype)[:, None], last.weight.to(h1.dtype), h1.t()).view(2, B, K, dc, n)
+        weights = torch.softmax(out[1], dim=1)
+        return (weights * out[0]).sum(dim=1)  # [B, dc, n]
