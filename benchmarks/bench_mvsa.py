@@ -138,12 +138,13 @@ def counted_gflop(run, attention_gflop: float) -> float:
     return counter.get_total_flops() / 1e9 + (0.0 if has_attention else attention_gflop)
 
 
-def gemm_gflops(device: str, tokens: int = 1201) -> float:
-    """This machine's fp32 GEMM rate at the ViT's MLP shape ([tokens, 768] x [768, 3072])."""
+def gemm_gflops(device: str, tokens: int = 1201, dtype: str = "fp32") -> float:
+    """This machine's GEMM rate at the ViT's MLP shape ([tokens, 768] x [768, 3072]), fp32 or bf16."""
     import torch
 
-    a = torch.randn(tokens, 768, device=device)
-    b = torch.randn(768, 3072, device=device)
+    dt = {"fp32": torch.float32, "bf16": torch.bfloat16}[dtype]
+    a = torch.randn(tokens, 768, device=device).to(dt)
+    b = torch.randn(768, 3072, device=device).to(dt)
     for _ in range(3):
         a @ b
     if device.startswith("cuda"):
@@ -186,9 +187,11 @@ def worker(kind: str, precision: str, device: str, repeats: int, threads: int, n
     h, w = model.resolution
     tokens = (h * 14 // 16 // 14) * (w * 14 // 16 // 14) + 1  # both ViTs: 1/16 grid + cls
     frame_gflop = None
-    if with_stages and device == "cpu" and precision == "fp32":
-        frame_gflop = counted_gflop(lambda: model.predict(*args, num_refinements=1, precision=precision),
-                                    3 * vit_gflop(tokens, attention_only=True))
+    counted = None
+    if with_stages and device == "cpu":  # the FLOP count is the network's, whatever the precision
+        counted = counted_gflop(lambda: model.predict(*args, num_refinements=1, precision="fp32"),
+                                3 * vit_gflop(tokens, attention_only=True))
+        frame_gflop = counted if precision == "fp32" else None
     result = {
         "kind": kind, "precision": precision, "device": device, "threads": threads, "sources": num_sources,
         "seconds": times, "cpu_seconds": cpu_times, "load_s": load_s, "load_rss_gb": load_rss, "peak_rss_gb": peak_gb,
@@ -196,7 +199,8 @@ def worker(kind: str, precision: str, device: str, repeats: int, threads: int, n
         "weights": weights, "inputs": source, "depth_median": float(depth.median()),
         "load_avg": os.getloadavg()[0], "stages": stages,
         "vit_tokens": tokens, "vit_gflop": vit_gflop(tokens), "gemm_gflops": gemm_gflops(device),
-        "frame_gflop": frame_gflop,
+        "gemm_gflops_bf16": gemm_gflops(device, dtype="bf16") if precision == "bf16" else None,
+        "frame_gflop": frame_gflop, "frame_gflop_fp32_count": counted,
     }
     if precision != "fp32":  # accuracy against fp32 on the same inputs
         ref = model.predict(*args, num_refinements=1, precision="fp32").depth.float().cpu()
@@ -269,6 +273,14 @@ def main(argv: list[str] | None = None) -> None:
                 print(f"{'':20s} floor: 3 ViT-B passes x {r['vit_gflop']:.0f} GFLOP ({r['vit_tokens']} tokens) at this "
                       f"machine's {r['gemm_gflops']:.0f} GFLOP/s GEMM rate = {vit_floor:.1f} s; measured ViTs "
                       f"{r['stages']['mono ViT'] + r['stages']['CV ViT']:.2f} s", flush=True)
+                if r.get("gemm_gflops_bf16"):
+                    bf16_floor = 3 * r["vit_gflop"] / r["gemm_gflops_bf16"]
+                    print(f"{'':20s} floor at this machine's bf16 GEMM rate, {r['gemm_gflops_bf16']:.0f} GFLOP/s "
+                          f"({r['gemm_gflops_bf16'] / r['gemm_gflops']:.1f}x fp32): 3 ViT-B passes = {bf16_floor:.1f} s"
+                          + (f"; the whole frame's {r['frame_gflop_fp32_count']:.0f} counted GFLOP = "
+                             f"{r['frame_gflop_fp32_count'] / r['gemm_gflops_bf16']:.1f} s (the cost volume, DPT head and "
+                             "depth range stay fp32 and run at the fp32 pace)" if r.get("frame_gflop_fp32_count") else ""),
+                          flush=True)
                 if r["frame_gflop"]:
                     floor = r["frame_gflop"] / r["gemm_gflops"]
                     print(f"{'':20s} floor: the whole frame's GEMMs, convolutions and attention, {r['frame_gflop']:.0f} GFLOP "
