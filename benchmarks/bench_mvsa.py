@@ -17,7 +17,9 @@ Each configuration also prints the wall time of every stage for one more frame a
 architecture's floor on this machine: the three ViT-B passes (mono encoder + the cost-volume
 ViT of each pass) are a fixed number of GEMM FLOPs, divided by the GEMM rate measured here,
 and (CPU fp32) the whole frame's counted GEMM + convolution + attention FLOPs at that rate.
-The official code on this 2-core machine class: hero 16.1-16.5 s, dot 8.5-8.8 s, 2.47 GB.
+bf16 configurations also print the floor at the measured bf16 GEMM rate. Ratios to the official code
+are measured side by side with ../shared/official-bench/official_bench.py (its README), never against
+figures recorded on another machine.
 """
 
 from __future__ import annotations
