@@ -245,4 +245,4 @@ def test_no_prune_callback_without_regularising_or_with_every_0(capture):
     assert "prune_floaters" not in names and "step_post_backward" in names
     pipeline.model.config.prior_prune = PriorPruneConfig(every=10)
     names = [cb.func.__name__ for cb in pipeline.get_training_callbacks(attributes)]
-    assert names[-1] == "prune_floaters"
+    assert names.index("prune_floaters") > names.index("step_post_backward")  # after densification

@@ -100,10 +100,11 @@ class MeshConfig:
     """Which training views to use: ``every:K`` (every K-th view) or ``all``."""
     min_alpha: float = 0.5
     """Rendered pixels whose accumulated opacity is below this carry no depth."""
-    max_spread: float = DEFAULT_MAX_SPREAD
+    max_spread: float | None = None
     """Rendered pixels whose depth spread along the ray (the model's depth_spread: std / mean of the
     Gaussians' depths it blends) is above this are no single surface and carry no depth (0 = off;
-    models that do not render depth_spread are not filtered)."""
+    models that do not render depth_spread are not filtered). Default: DEFAULT_MAX_SPREAD with
+    --prior fill, off without (alone it costs more recall than it gains precision: see DEFAULT_MAX_SPREAD)."""
     min_confidence: float = 0.0
     """With --from-depths: drop pixels whose MVSA confidence is below this."""
     consistency_views: int | None = None
@@ -197,8 +198,9 @@ def _fused_depth(rendered: dict, wanted: str, config_path: Path, notes: set[str]
     return rendered["depth"], "depth"
 
 
-def _prior_depth(maps: MapsFolder, stem: str, size: tuple[int, int]) -> np.ndarray | None:
-    """The run's MVSA depth of one view (capture units) at the render's size (H, W), nearest map pixel."""
+def _prior_depth(maps: MapsFolder, stem: str, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """The run's MVSA depth of one view (capture units) and its confidence (None without a map) at the
+    render's size (H, W), nearest map pixel; None where the view has no depth map."""
     import torch
 
     from mvsa_splat.splat.datamanager import nearest_resize
@@ -206,7 +208,12 @@ def _prior_depth(maps: MapsFolder, stem: str, size: tuple[int, int]) -> np.ndarr
     if not maps.has("depth", stem):
         return None
     depth = np.nan_to_num(maps.load_depth(stem), nan=0.0, posinf=0.0, neginf=0.0)  # [Hc, Wc]
-    return nearest_resize(torch.from_numpy(np.ascontiguousarray(depth))[..., None], size)[..., 0].numpy()
+    confidence = maps.load_confidence(stem, depth.shape)  # [Hc, Wc] or None
+
+    def resized(array: np.ndarray) -> np.ndarray:
+        return nearest_resize(torch.from_numpy(np.ascontiguousarray(array))[..., None], size)[..., 0].numpy()
+
+    return resized(depth), (resized(confidence) if confidence is not None else None)
 
 
 def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dict, filters: dict):
@@ -251,7 +258,8 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
             raise MeshError(f"{maps.root}: no depth/ folder for --prior {mode}; pass --prior-maps or run "
                             f"`mvsa_splat precompute --data {capture.root}`")
         info.update(prior_maps=str(maps.root))
-    info.update(prior=mode)
+    max_spread = config.max_spread if config.max_spread is not None else (DEFAULT_MAX_SPREAD if mode == "fill" else 0.0)
+    info.update(prior=mode, max_spread=max_spread)
     model = pipeline.model
     device = next(model.parameters()).device
     views, priors, dropped, notes, fused_keys = [], [], [], set(), set()
@@ -265,8 +273,8 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         alpha = rendered["accumulation"][..., 0].float().cpu().numpy()
         low_alpha = (depth > 0) & (alpha < config.min_alpha)
         spread = rendered.get("depth_spread")
-        if config.max_spread > 0 and spread is not None:
-            spread_out = (depth > 0) & ~low_alpha & (spread[..., 0].float().cpu().numpy() > config.max_spread)
+        if max_spread > 0 and spread is not None:
+            spread_out = (depth > 0) & ~low_alpha & (spread[..., 0].float().cpu().numpy() > max_spread)
         else:
             spread_out = np.zeros_like(low_alpha)
         filters["rendered_pixels"] = filters.get("rendered_pixels", 0) + int((depth > 0).sum())
@@ -281,7 +289,7 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         views.append(DepthView(depth, K, world_T_cam, image, stem))
         if maps is not None:
             priors.append(_prior_depth(maps, stem, depth.shape))
-    if config.max_spread > 0 and "depth_spread" not in rendered:
+    if max_spread > 0 and "depth_spread" not in rendered:
         notes.add("the model renders no depth_spread (plain Splatfacto or an older run): --max-spread not applied")
     for note in sorted(notes):
         print(f"mvsa_splat mesh: note: {note}")
@@ -304,20 +312,27 @@ def _cut_confidence(views: list[DepthView], min_confidence: float) -> tuple[list
     return cut, removed
 
 
-def _with_prior(views: list[DepthView], priors: list[np.ndarray | None], dropped: list[np.ndarray], mode: str,
+def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray], mode: str,
                 tolerance: float) -> tuple[list[DepthView], int]:
     """--prior fill / agree: each view's depth with the prior's where the splat's render was dropped
-    (fill) or where the two agree (agree); how many pixels took it."""
+    (fill) or where the two agree (agree); how many pixels took it. Filled views carry a confidence
+    (the prior's where it filled, 1 on the splat's pixels), so that the fusion defaults are measured
+    on the confident surface, as for --from-depths."""
     out, used = [], 0
     for view, prior, hole in zip(views, priors, dropped):
         if prior is None:
             out.append(view)
             continue
+        prior_depth, prior_confidence = prior
         if mode == "fill":
-            depth, count = prior_where_dropped(view.depth, hole, prior)
+            depth, count = prior_where_dropped(view.depth, hole, prior_depth)
+            confidence = None
+            if prior_confidence is not None:
+                confidence = np.where(hole & (prior_depth > 0), prior_confidence, 1.0).astype(np.float32)
+            out.append(replace(view, depth=depth, confidence=confidence))
         else:
-            depth, count = prior_where_agreeing(view.depth, prior, tolerance)
-        out.append(replace(view, depth=depth))
+            depth, count = prior_where_agreeing(view.depth, prior_depth, tolerance)
+            out.append(replace(view, depth=depth))
         used += count
     return out, used
 
@@ -370,7 +385,7 @@ def run(config: MeshConfig) -> Path:
     consistency.check()
     if config.prior in ("agree", "fill") and config.load_config is None:
         raise MeshError(f"--prior {config.prior} combines a trained model's rendered surface with its maps; it needs --load-config")
-    if config.max_spread < 0:
+    if config.max_spread is not None and config.max_spread < 0:
         raise MeshError(f"--max-spread {config.max_spread}: must be >= 0 (0 = off; a relative depth spread, e.g. {DEFAULT_MAX_SPREAD})")
     if config.prior_tol <= 0:
         raise MeshError(f"--prior-tol {config.prior_tol}: must be > 0 (a relative depth tolerance, e.g. 0.02)")
