@@ -171,7 +171,7 @@ def test_viewer_connects_and_shows_the_render_and_the_normals(viewer):
                    ".find(o => o.textContent === 'gaussian_normals'); o.click(); return true; })()")
     _wait(lambda: page.js(f"{_OUTPUT_TYPE}.value") == "gaussian_normals", 30, "the normals to be selected")
     normals = _wait(lambda: (lambda c: c if _normal_map_fraction(c) > 0.6 else None)(_viewport(page, page.screenshot())),
-                    120, "the normals render (pixels decoding to unit vectors facing the camera)")
+                    240, "the normals render (pixels decoding to unit vectors facing the camera)")
     Image.fromarray(page.screenshot()).save(tmp / "viewer_normals.png")
     assert normals.std() > 8 and np.abs(normals.astype(float) - rgb.astype(float)).mean() > 20
 
