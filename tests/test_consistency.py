@@ -206,6 +206,10 @@ def test_prior_depth_is_read_at_the_render_size(tmp_path):
     maps = MapsFolder(tmp_path / "mvsa")
     depth = np.arange(48 * 64, dtype=np.float32).reshape(48, 64)
     maps.save_depth("frame_00000", depth)
-    half = _prior_depth(maps, "frame_00000", (24, 32))
+    half, confidence = _prior_depth(maps, "frame_00000", (24, 32))
     np.testing.assert_array_equal(half, depth[1::2, 1::2])  # the map pixel under each render pixel's centre
+    assert confidence is None  # no confidence map saved
+    maps.save_confidence("frame_00000", depth / depth.max())
+    _, confidence = _prior_depth(maps, "frame_00000", (24, 32))
+    np.testing.assert_array_equal(confidence, (depth / depth.max())[1::2, 1::2])
     assert _prior_depth(maps, "frame_00001", (24, 32)) is None

@@ -66,11 +66,16 @@ surface. The maps themselves: at the 1 % tolerance it removed 76 % of the oracle
 cut F@2 % from 0.53 to 0.17 at precision 0.999. Turn it on (2) for renders with floaters."""
 
 
-DEFAULT_MAX_SPREAD = 0.02
-"""--max-spread default. Measured on bench_geometry's objects scene (plane-sweep maps, 600 iterations,
-F@1 % / F@2 %): off 0.867 / 0.947; 0.02 alone 0.872 / 0.932 (precision 0.98 / 0.999, recall lost where
-the splat is thick); 0.02 with --prior fill 0.918 / 0.971 against the maps' own fusion 0.914 / 0.970;
-0.04 with fill 0.909 / 0.971; 0.01 with fill (confidence >= 0.5 only) 0.858 / 0.914."""
+DEFAULT_MAX_SPREAD = 0.04
+"""--max-spread default (with --prior fill). Measured with benchmarks/bench_geometry.py (24 views 128x96,
+600 iterations; F@1 % / F@2 %, mvsa-splatfacto meshes of the same trained models):
+- objects, plane-sweep maps: no filter 0.870 / 0.948; 0.02 + fill 0.921 / 0.971; 0.04 + fill 0.916 / 0.972
+  (fusion of the maps 0.913 / 0.970); 0.02 alone 0.872 / 0.932 (precision 0.98, recall lost where the
+  splat is thick, so the filter is off without fill).
+- outdoor, oracle: none 0.507 / 0.616; 0.02 0.498 / 0.628; 0.04 0.526 / 0.632 (fusion 0.468 / 0.617).
+- outdoor, plane sweep: none 0.430 / 0.626; 0.02 0.306 / 0.438; 0.04 0.324 / 0.457 (fusion 0.306 / 0.473):
+  the far, thick background is dropped and the unconfident sweep fills it badly.
+- room: equal within 0.01 (oracle 0.96 / 0.995; plane sweep 0.79 / 0.88)."""
 
 
 class MeshError(ValueError):
@@ -124,6 +129,8 @@ class MeshConfig:
     ``auto``: fill for runs trained on maps (mvsa-splatfacto), off for runs without (plain Splatfacto)."""
     prior_tol: float = 0.02
     """Relative tolerance within which the MVSA depth counts as agreeing (--prior agree)."""
+    prior_min_confidence: float = 0.0
+    """--prior fill takes the MVSA depth only where its confidence is at least this."""
     prior_maps: Path | None = None
     """Maps folder for --prior fill/agree (default: the run's --pipeline.datamanager.mvsa-dir, else DATA/mvsa)."""
     min_component: float = 0.002
@@ -313,7 +320,7 @@ def _cut_confidence(views: list[DepthView], min_confidence: float) -> tuple[list
 
 
 def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray], mode: str,
-                tolerance: float) -> tuple[list[DepthView], int]:
+                tolerance: float, min_confidence: float = 0.0) -> tuple[list[DepthView], int]:
     """--prior fill / agree: each view's depth with the prior's where the splat's render was dropped
     (fill) or where the two agree (agree); how many pixels took it. Filled views carry a confidence
     (the prior's where it filled, 1 on the splat's pixels), so that the fusion defaults are measured
@@ -325,6 +332,8 @@ def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray],
             continue
         prior_depth, prior_confidence = prior
         if mode == "fill":
+            if min_confidence > 0 and prior_confidence is not None:
+                prior_depth = np.where(prior_confidence >= min_confidence, prior_depth, 0.0)
             depth, count = prior_where_dropped(view.depth, hole, prior_depth)
             confidence = None
             if prior_confidence is not None:
@@ -419,7 +428,8 @@ def run(config: MeshConfig) -> Path:
     filters["removed_by_consistency"] = consistency_stats["removed_pixels"]
     paper_scale = metres_per_unit if config.defaults == "paper" else None
     if priors is not None:
-        views, filters["prior_pixels"] = _with_prior(views, priors, dropped, prior_mode, config.prior_tol)
+        views, filters["prior_pixels"] = _with_prior(views, priors, dropped, prior_mode, config.prior_tol,
+                                                     config.prior_min_confidence)
     # after the prior's pixels: the defaults describe the surface that is fused
     params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, paper_scale)
     filters["fused_pixels"] = sum(int((clean_depth(v.depth) > 0).sum()) for v in views)
