@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -27,6 +26,7 @@ from pathlib import Path
 from typing import Literal, Tuple
 
 import tyro
+from machine import cpu_model  # benchmarks/machine.py (scripts run from benchmarks/)
 
 Scene = Literal["room", "objects", "outdoor"]
 Texture = Literal["none", "low", "full"]
@@ -57,16 +57,6 @@ class BenchDepthConfig:
     """Extra `mvsa_splat precompute` arguments (e.g. "--resolution 320x240")."""
     redo: bool = False
     """Recompute the maps even if they exist."""
-
-
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _run(cmd: list[str], log: Path) -> tuple[float, float]:
@@ -160,7 +150,7 @@ def acceptance(rows: list[dict]) -> list[str]:
 
 def main() -> None:
     config = tyro.cli(BenchDepthConfig)
-    print(f"bench_depth: {config.views} views {config.width}x{config.height}, CPU {_cpu_name()} "
+    print(f"bench_depth: {config.views} views {config.width}x{config.height}, CPU {cpu_model()} "
           f"({os.cpu_count()} cores), load {os.getloadavg()[0]:.1f}")
     print(HEADER, flush=True)
     rows = run(config)
@@ -168,7 +158,7 @@ def main() -> None:
     lines = acceptance(rows)
     print("\n".join(lines))
     payload = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()},
-               "cpu": _cpu_name(), "load_after": os.getloadavg()[0], "rows": rows, "acceptance": lines}
+               "cpu": cpu_model(), "load_after": os.getloadavg()[0], "rows": rows, "acceptance": lines}
     (config.out / "bench_depth.json").write_text(json.dumps(payload, indent=1, default=list))
 
 

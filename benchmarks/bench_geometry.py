@@ -39,7 +39,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -53,6 +52,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_train import _map_error, _planesweep_maps  # noqa: E402  (benchmarks/ is no package)
+from machine import cpu_model  # benchmarks/machine.py (scripts run from benchmarks/)
 
 MapSource = Literal["planesweep", "oracle"]
 THRESHOLDS = (0.01, 0.02)
@@ -129,16 +129,6 @@ class Run:
 
 def short_hash(parts: Sequence[str]) -> str:
     return hashlib.sha1("\x00".join(parts).encode()).hexdigest()[:8]
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _env(jobs: int) -> Dict[str, str]:

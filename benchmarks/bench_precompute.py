@@ -36,6 +36,7 @@ if str(REPO) not in sys.path:  # run from a checkout: import this repository's p
 from parity_weights import parity_checkpoint  # noqa: E402  (beside this script)
 
 from mvsa_splat.precompute.phases import phase_table  # noqa: E402
+from machine import cpu_model  # benchmarks/machine.py (scripts run from benchmarks/)
 
 
 def _rss_bytes() -> int:
@@ -67,14 +68,6 @@ class PeakRSS:
         self._stop.set()
         self._thread.join()
         self.peak = max(self.peak, _rss_bytes())
-
-
-def _cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), "unknown")
-    except OSError:
-        return "unknown"
 
 
 def sweep_grid_accuracy(spec: dict) -> dict:
@@ -261,7 +254,7 @@ def main() -> None:
 
     print(f"\n## precompute, {base['frames']} frames of a {args.views}-view {args.width}x{args.height} room, "
           f"model input budget {args.resolution}, {args.num_sources} sources, {args.device}, {args.threads} threads")
-    print(f"CPU: {_cpu_model()}; load average before the runs {load_before}, after {os.getloadavg()[0]:.2f} "
+    print(f"CPU: {cpu_model()}; load average before the runs {load_before}, after {os.getloadavg()[0]:.2f} "
           f"(other jobs share the cores when it is above 0)")
     print("| config | precision | cache | run s/frame | depth frames/s | run frames/s | depth CPU s/frame | "
           "system / user time | peak RSS GB | abs-rel (confident) |")

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import platform
 import statistics
 import time
 
@@ -28,6 +27,7 @@ import torch
 
 from mvsa_splat.raster import fast
 from mvsa_splat.raster.tiles import rasterization, rasterize_dense_reference
+from machine import cpu_model  # benchmarks/machine.py (scripts run from benchmarks/)
 
 
 def make_scene(n: int, width: int, height: int, device: str = "cpu", seed: int = 0):
@@ -45,14 +45,6 @@ def make_scene(n: int, width: int, height: int, device: str = "cpu", seed: int =
     Ks = torch.tensor([[focal, 0, width / 2], [0, focal, height / 2], [0, 0, 1.0]])[None]
     params = [t.to(device).requires_grad_(True) for t in (means, quats, scales, opacities, sh)]
     return params, viewmats.to(device), Ks.to(device)
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as info:
-            return next(line.split(":", 1)[1].strip() for line in info if line.startswith("model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown CPU"
 
 
 def gemm_gflops(threads: int, n: int = 1024) -> float:

@@ -21,8 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -40,14 +38,7 @@ from mvsa.training import TrainConfig, TrainingData, train  # noqa: E402
 from mvsa.training.augment import AugmentConfig  # noqa: E402
 from mvsa.training.validation import evaluate  # noqa: E402
 from mvsa_splat.train_mvsa import capture_scene  # noqa: E402
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        return next(line.split(":", 1)[1].strip() for line in out.splitlines() if line.startswith("Model name"))
-    except (OSError, StopIteration):
-        return platform.processor() or "unknown"
+from machine import cpu_model  # benchmarks/machine.py (scripts run from benchmarks/)
 
 
 def load() -> str:
