@@ -28,14 +28,16 @@ CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--use-angle=swiftshader", "--en
                   "--disable-extensions", "--no-first-run", "--mute-audio")
 
 
-def _wait(condition, timeout: float, what: str, poll: float = 0.25):
+def _wait(condition, timeout: float, what, poll: float = 0.25):
+    """The first true value of ``condition()`` within ``timeout`` seconds; ``what`` (a string, or a
+    function giving one) names what was awaited, and what was last seen, in the error."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = condition()
         if isinstance(value, np.ndarray) or value:
             return value
         time.sleep(poll)
-    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what() if callable(what) else what}")
 
 
 class Page:
@@ -134,15 +136,35 @@ def _normal_map_fraction(pixels: np.ndarray) -> float:
     """Fraction of RGB pixels that look like a normal map facing the camera: they decode, as
     (1 - n) / 2, to unit vectors whose z is not positive (blue >= 1/2; a dark grey decodes to a
     unit vector too, but one facing away)."""
+    return float(np.mean(_facing_unit_normals(pixels)))
+
+
+def _facing_unit_normals(pixels: np.ndarray) -> np.ndarray:
     n = 1.0 - 2.0 * pixels.astype(np.float64) / 255.0
     unit = np.abs(np.linalg.norm(n, axis=-1) - 1.0) < 0.12
-    return float(np.mean(unit & (n[..., 2] <= 0.1)))
+    return unit & (n[..., 2] <= 0.1)
+
+
+def _covered(pixels: np.ndarray) -> np.ndarray:
+    """Pixels the Gaussians cover in a normals render (``normal_colours`` leaves the rest black)."""
+    return pixels.astype(int).max(-1) > 24
 
 
 def _rendered(page: Page) -> bool:
     """The viewer reports a render it sent (its stats say "Resolution: WxHpx")."""
     text = page.js("document.body ? document.body.innerText : ''") or ""
     return "Resolution:" in text and "Resolution: 0x0px" not in text
+
+
+def _pick_output(page: Page, name: str) -> None:
+    """Open the "Output type" list and click ``name`` in it."""
+    page.js(f"{_OUTPUT_TYPE}.click()")
+    options = _wait(lambda: page.js("[...document.querySelectorAll('[role=option]')].map(o => o.textContent)"), 30,
+                    "the Output type list to open")
+    assert {"rgb", "gaussian_normals", "surface_depth", "depth_normal_consistency"} <= set(options)
+    assert page.js("(() => { const o = [...document.querySelectorAll('[role=option]')]"
+                   f".find(o => o.textContent === {name!r}); o.click(); return true; }})()")
+    _wait(lambda: page.js(f"{_OUTPUT_TYPE}.value") == name, 30, f"{name} to be selected")
 
 
 def test_viewer_connects_and_shows_the_render_and_the_normals(viewer):
@@ -162,16 +184,42 @@ def test_viewer_connects_and_shows_the_render_and_the_normals(viewer):
     Image.fromarray(page.screenshot()).save(tmp / "viewer_rgb.png")
     assert _normal_map_fraction(rgb) < 0.3
 
-    # pick the normals as a user does: open the "Output type" list, click the option
-    page.js(f"{_OUTPUT_TYPE}.click()")
-    options = _wait(lambda: page.js("[...document.querySelectorAll('[role=option]')].map(o => o.textContent)"), 30,
-                    "the Output type list to open")
-    assert {"rgb", "gaussian_normals", "surface_depth", "depth_normal_consistency"} <= set(options)
-    assert page.js("(() => { const o = [...document.querySelectorAll('[role=option]')]"
-                   ".find(o => o.textContent === 'gaussian_normals'); o.click(); return true; })()")
-    _wait(lambda: page.js(f"{_OUTPUT_TYPE}.value") == "gaussian_normals", 30, "the normals to be selected")
-    normals = _wait(lambda: (lambda c: c if _normal_map_fraction(c) > 0.6 else None)(_viewport(page, page.screenshot())),
-                    240, "the normals render (pixels decoding to unit vectors facing the camera)")
+    # how much of the view the Gaussians cover depends on the viewer's start camera and on the few
+    # training steps (it differs between CPU families): judge the covered pixels, of which there must
+    # be a good part of the view, and keep what was seen for the error
+    seen = {"covered": 0.0, "unit": 0.0}
+
+    def normals_view():
+        crop = _viewport(page, page.screenshot())
+        covered = _covered(crop)
+        seen["covered"] = float(covered.mean())
+        seen["unit"] = float(_facing_unit_normals(crop)[covered].mean()) if covered.any() else 0.0
+        seen["crop"] = crop
+        return crop if seen["covered"] > 0.2 and seen["unit"] > 0.8 else None
+
+    def normals_missing() -> str:
+        if "crop" in seen:
+            Image.fromarray(seen["crop"]).save(tmp / "viewer_normals_last.png")
+        changed = float(np.abs(seen["crop"].astype(float) - rgb.astype(float)).mean()) if "crop" in seen else 0.0
+        log = (tmp / "ns-viewer.log").read_text()[-2000:]
+        return (f"the normals render: last seen {seen['covered']:.0%} of the view covered, {seen['unit']:.0%} of it "
+                f"decoding to unit normals facing the camera (need > 20 % and > 80 %), {changed:.1f} grey levels "
+                f"from the rgb view, 'Output type' showing {page.js(f'{_OUTPUT_TYPE}.value')!r} (screenshot "
+                f"{tmp / 'viewer_normals_last.png'}); ns-viewer's log ends:\n{log}")
+
+    # pick the normals as a user does: open the "Output type" list, click the option; a user whose
+    # pick shows nothing for a while picks again (once)
+    for attempt, patience in enumerate((120, 150)):
+        _pick_output(page, "rgb" if attempt else "gaussian_normals")
+        if attempt:
+            _pick_output(page, "gaussian_normals")
+        try:
+            normals = _wait(normals_view, patience, normals_missing)
+            break
+        except AssertionError as missed:
+            if attempt:
+                raise
+            print(f"picking the normals again: {missed}")  # shown with a later failure
     Image.fromarray(page.screenshot()).save(tmp / "viewer_normals.png")
     assert normals.std() > 8 and np.abs(normals.astype(float) - rgb.astype(float)).mean() > 20
 
