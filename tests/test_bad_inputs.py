@@ -432,6 +432,18 @@ def test_mesh_from_depths_blames_a_depth_of_another_aspect_not_the_confidence(ca
     assert str(bad) in out and "aspect" in out and "confidence" not in out, out
 
 
+@pytest.mark.parametrize("flag, value, says", [
+    ("--voxel-size", "0", "--voxel-size 0.0: must be > 0"),
+    ("--max-depth", "-1", "--max-depth -1.0: must be > 0"),
+    ("--prior-min-confidence", "1.5", "--prior-min-confidence 1.5: must be in [0, 1]"),
+])
+def test_mesh_refuses_out_of_range_settings_before_any_work(capture, flag, value, says):
+    from mvsa_splat.meshing.extract import main
+
+    code, out = run_cli(main, ["--from-depths", capture / "mvsa", flag, value])
+    assert code != 0 and says in out and one_line(out), out
+
+
 def test_compare_checks_the_report_folder_before_comparing(capture, tmp_path):
     from mvsa_splat.meshing.compare import main
 

@@ -134,6 +134,43 @@ def test_prior_fills_only_the_pixels_the_splat_filters_dropped():
         prior_where_dropped(splat, dropped[:, :3], prior)
 
 
+def test_dropped_pixels_the_prior_cannot_fill_keep_the_fallback_depth():
+    splat = np.array([[2.0, 0.0, 0.0, 0.0]], np.float32)
+    dropped = np.array([[False, True, True, True]])
+    prior = np.array([[2.5, 2.2, 0.0, 0.0]], np.float32)  # unconfident (0) at pixels 2 and 3
+    fallback = np.array([[9.0, 4.0, 2.4, 0.0]], np.float32)  # the splat's own depth at pixels 1, 2 (spread)
+    fused, used = prior_where_dropped(splat, dropped, prior, fallback=fallback)
+    np.testing.assert_allclose(fused, [[2.0, 2.2, 2.4, 0.0]])  # kept pixel 0 and filled pixel 1 ignore the fallback
+    assert used == 1
+    with pytest.raises(ValueError, match="fallback"):
+        prior_where_dropped(splat, dropped, prior, fallback=fallback[:, :3])
+
+
+def _one_view(depth: np.ndarray) -> DepthView:
+    K = np.array([[10.0, 0.0, 2.0], [0.0, 10.0, 0.5], [0.0, 0.0, 1.0]])
+    return DepthView(depth.astype(np.float32), K, np.eye(4), np.zeros(depth.shape + (3,), np.uint8), "v")
+
+
+def test_fill_agree_takes_the_prior_where_it_agrees_and_where_the_splat_was_dropped():
+    from mvsa_splat.meshing.extract import _with_prior
+
+    splat = np.array([[2.0, 2.0, 0.0, 0.0]], np.float32)  # pixels 2 (spread) and 3 (alpha) dropped
+    dropped = np.array([[False, False, True, True]])
+    spread_depth = np.array([[0.0, 0.0, 2.6, 0.0]], np.float32)
+    prior = np.array([[2.03, 2.5, 2.2, 3.0]], np.float32)
+    confidence = np.array([[0.9, 0.9, 0.1, 0.9]], np.float32)
+    depths = {}
+    for mode, min_confidence in (("fill", 0.0), ("agree", 0.0), ("fill-agree", 0.0), ("fill-agree", 0.5)):
+        (view,), used = _with_prior([_one_view(splat)], [(prior, confidence)], [dropped], [spread_depth],
+                                    mode, tolerance=0.02, min_confidence=min_confidence)
+        depths[mode, min_confidence] = view.depth[0].tolist()
+    np.testing.assert_allclose(depths["fill", 0.0], [2.0, 2.0, 2.2, 3.0])
+    np.testing.assert_allclose(depths["agree", 0.0], [2.03, 2.0, 0.0, 0.0])
+    np.testing.assert_allclose(depths["fill-agree", 0.0], [2.03, 2.0, 2.2, 3.0])
+    # below the confidence the spread pixel keeps the splat's depth; the confident alpha hole is filled
+    np.testing.assert_allclose(depths["fill-agree", 0.5], [2.03, 2.0, 2.6, 3.0])
+
+
 def test_bad_settings_are_named():
     views = plane_views(count=2)
     with pytest.raises(ConsistencyError, match="needs at least 3 views"):

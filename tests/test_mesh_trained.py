@@ -95,8 +95,10 @@ def test_mesh_of_a_trained_model_has_the_seen_surface_area(trained_mesh):
     area = mesh.get_surface_area()
     sidecar = json.loads(Path(f"{mesh_path}.json").read_text())
     print(f"mesh area {area:.2f}, true surface seen by the cameras {seen_area:.2f}; filters {sidecar['filters']}")
-    # a run trained on maps: pixels where the render is no single surface take the prior's depth
-    assert sidecar["prior"] == "fill" and sidecar["filters"]["removed_by_spread"] > 0
+    # a run trained on maps: pixels where the render is no single surface take the prior's depth, and
+    # rendered pixels the prior agrees with take the prior's
+    assert sidecar["prior"] == "fill-agree" and sidecar["filters"]["removed_by_spread"] > 0
+    assert sidecar["filters"]["prior_pixels"] > sidecar["filters"]["removed_by_spread"]
     assert abs(area - seen_area) <= 0.2 * seen_area
 
 

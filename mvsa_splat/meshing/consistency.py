@@ -145,15 +145,24 @@ def prior_where_agreeing(
 def prior_where_dropped(
     depth: np.ndarray,  # [H, W] the splat's surface depth after the filters, capture units, 0 = invalid
     dropped: np.ndarray,  # [H, W] bool: pixels the alpha / spread filters took the splat's depth from
-    prior: np.ndarray,  # [H, W] the prior's depth at the same pixels, capture units, 0 = invalid
+    prior: np.ndarray,  # [H, W] the prior's depth at the same pixels, capture units, 0 = invalid (or unconfident)
+    fallback: np.ndarray | None = None,  # [H, W] depth to keep where the prior has none, 0 = none
 ) -> tuple[np.ndarray, int]:
     """The prior's depth at the pixels where the splat's render is no single surface (``dropped``),
-    the splat's elsewhere; and how many pixels took the prior's."""
+    the splat's elsewhere, and ``fallback`` at dropped pixels the prior cannot fill (the splat's own
+    depth there, when a filter took it only because a better one might be found); and how many
+    pixels took the prior's."""
     depth, prior = clean_depth(depth), clean_depth(prior)
     if depth.shape != prior.shape or dropped.shape != depth.shape:
         raise ValueError(f"prior depth {prior.shape}, mask {dropped.shape} and rendered depth {depth.shape} differ in size")
     fill = dropped & (prior > 0)
-    return np.where(fill, prior, depth).astype(np.float32), int(fill.sum())
+    filled = np.where(fill, prior, depth)
+    if fallback is not None:
+        fallback = clean_depth(fallback)
+        if fallback.shape != depth.shape:
+            raise ValueError(f"fallback depth {fallback.shape} and rendered depth {depth.shape} differ in size")
+        filled = np.where(dropped & ~fill & (fallback > 0), fallback, filled)
+    return filled.astype(np.float32), int(fill.sum())
 
 
 def surface_depths(views: Sequence[DepthView]) -> np.ndarray:

@@ -13,10 +13,9 @@ From depths (``--from-depths CAPTURE/mvsa``): the precomputed MVSA depth maps (o
 Both then keep only real surface before fusing (`mvsa_splat.meshing.consistency`): a pixel survives
 when ``--consistency-views`` of its neighbour views agree with its depth (COLMAP's fusion rule);
 pixels whose rendered depth spreads along the ray (``--max-spread``: skins between a foreground and
-a background, thick clouds) carry no depth, and with ``--prior fill`` (the default for runs trained on
-maps) take the run's MVSA depth instead; ``--prior agree`` fuses the MVSA depth where it agrees with the
-rendered surface; the default
-voxel size and max depth are measured on the surviving (and, for maps, confident) surface; after
+a background, thick clouds) carry no depth, and with ``--prior fill`` take the run's MVSA depth
+instead; ``--prior agree`` fuses the MVSA depth where it agrees with the rendered surface, and
+``--prior fill-agree`` (the default for runs trained on maps) does both; the default voxel size and max depth are measured on the surviving (and, for maps, confident) surface; after
 fusion, connected pieces below ``--min-component`` of the triangles are dropped. The filter needs
 every view at once, so all selected views are held in memory (per view an H x W float32 depth and
 its H x W x 3 uint8 image; plus an H x W float32 confidence for maps). The mesh is in the capture's
@@ -78,6 +77,25 @@ DEFAULT_MAX_SPREAD = 0.04
 - room: equal within 0.01 (oracle 0.96 / 0.995; plane sweep 0.79 / 0.88)."""
 
 
+DEFAULT_PRIOR = "fill-agree"
+"""What --prior auto means for a run trained on maps. Measured with benchmarks/bench_geometry.py (24 views
+128x96, 600 iterations, --max-spread 0.04; F@1 % / F@2 % of the same trained models, fusion of the maps
+in brackets): fill / fill-agree
+- room, oracle: 0.965 / 0.995, 0.973 / 0.995 (0.967 / 0.989); plane sweep 0.786 / 0.879, 0.789 / 0.879 (0.776 / 0.873)
+- objects, oracle: 0.983 / 1.000, 0.993 / 1.000 (0.988 / 1.000); plane sweep 0.916 / 0.972, 0.917 / 0.973 (0.913 / 0.970)
+- outdoor, oracle: 0.526 / 0.632, 0.499 / 0.655 (0.468 / 0.617); plane sweep 0.324 / 0.457, 0.336 / 0.462 (0.306 / 0.473)
+The agreeing MVSA depths are noisier than the splat's surface: normal consistency falls (room oracle
+0.949 -> 0.917, objects oracle 0.934 -> 0.861, plane sweep -0.01 to -0.02)."""
+
+DEFAULT_PRIOR_MIN_CONFIDENCE = 0.0
+"""--prior-min-confidence default. Measured as DEFAULT_PRIOR (--prior fill; F@1 % / F@2 %): the far,
+unconfident plane-sweep background of outdoor fills badly (0: 0.324 / 0.457; 0.15: 0.448 / 0.637 with
+the spread-dropped pixels keeping the splat's depth, 0.366 / 0.525 with them left empty; 0.3: 0.439 /
+0.621), but objects' plane-sweep edges need even unconfident MVSA depths (0: 0.916 / 0.972; 0.15:
+0.887 / 0.960; 0.3: 0.876 / 0.951) and outdoor with oracle maps too (0: 0.526 / 0.632; 0.15: 0.507 /
+0.620). Raise it for captures with a far, weakly matched background."""
+
+
 class MeshError(ValueError):
     """The inputs of `mvsa_splat mesh` are unusable (named file, and what to do)."""
 
@@ -109,7 +127,7 @@ class MeshConfig:
     """Rendered pixels whose depth spread along the ray (the model's depth_spread: std / mean of the
     Gaussians' depths it blends) is above this are no single surface and carry no depth (0 = off;
     models that do not render depth_spread are not filtered). Default: DEFAULT_MAX_SPREAD with
-    --prior fill, off without (alone it costs more recall than it gains precision: see DEFAULT_MAX_SPREAD)."""
+    --prior fill / fill-agree, off without (alone it costs more recall than it gains precision: see DEFAULT_MAX_SPREAD)."""
     min_confidence: float = 0.0
     """With --from-depths: drop pixels whose MVSA confidence is below this."""
     consistency_views: int | None = None
@@ -122,17 +140,20 @@ class MeshConfig:
     """Relative depth tolerance of the consistency check."""
     consistency_px: float = 1.0
     """Reprojection tolerance of the consistency check, in pixels (of the coarser of two views)."""
-    prior: Literal["auto", "off", "fill", "agree"] = "auto"
+    prior: Literal["auto", "off", "fill", "agree", "fill-agree"] = "auto"
     """The run's MVSA depths in the mesh. ``fill``: where the alpha / spread filters removed the
     render's depth, fuse the MVSA depth (the splat where it is one sharp surface, the prior where it is
     not); ``agree``: where the MVSA depth agrees with the rendered surface, fuse the MVSA depth;
-    ``auto``: fill for runs trained on maps (mvsa-splatfacto), off for runs without (plain Splatfacto)."""
+    ``fill-agree``: both; ``auto``: fill-agree for runs trained on maps (mvsa-splatfacto), off for runs
+    without (plain Splatfacto). Measured: see DEFAULT_PRIOR."""
     prior_tol: float = 0.02
-    """Relative tolerance within which the MVSA depth counts as agreeing (--prior agree)."""
-    prior_min_confidence: float = 0.0
-    """--prior fill takes the MVSA depth only where its confidence is at least this."""
+    """Relative tolerance within which the MVSA depth counts as agreeing (--prior agree, fill-agree)."""
+    prior_min_confidence: float | None = None
+    """--prior fill takes the MVSA depth only where its confidence is at least this; a pixel dropped
+    for its spread where the MVSA depth is less confident keeps the splat's depth. Default:
+    DEFAULT_PRIOR_MIN_CONFIDENCE."""
     prior_maps: Path | None = None
-    """Maps folder for --prior fill/agree (default: the run's --pipeline.datamanager.mvsa-dir, else DATA/mvsa)."""
+    """Maps folder for --prior fill / agree / fill-agree (default: the run's --pipeline.datamanager.mvsa-dir, else DATA/mvsa)."""
     min_component: float = 0.002
     """Drop connected pieces of the mesh with fewer than this fraction of its triangles."""
     min_component_triangles: int = 0
@@ -226,10 +247,11 @@ def _prior_depth(maps: MapsFolder, stem: str, size: tuple[int, int]) -> tuple[np
 def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dict, filters: dict):
     """Render the training views of a trained model, as views in the capture's frame and units.
 
-    Returns ``(views, priors, dropped, prior_mode)``: ``priors`` [H, W] per view (None where a view has
-    no map) when the prior is used, else None; ``dropped`` [H, W] bool per view, the pixels the alpha
-    and spread filters removed; ``prior_mode`` what ``--prior`` resolved to. Counts what the filters
-    removed into ``filters``.
+    Returns ``(views, priors, dropped, spread_depths, prior_mode)``: ``priors`` [H, W] per view (None
+    where a view has no map) when the prior is used, else None; ``dropped`` [H, W] bool per view, the
+    pixels the alpha and spread filters removed; ``spread_depths`` [H, W] per view, the rendered depth
+    the spread filter removed (0 elsewhere); ``prior_mode`` what ``--prior`` resolved to. Counts what
+    the filters removed into ``filters``.
     """
     import torch
     from rich.progress import track
@@ -252,7 +274,7 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
     trained_on_maps = run_maps is not None and bool(getattr(pipeline.model.config, "regularise", False))
     mode = config.prior
     if mode == "auto":  # plain Splatfacto (even on our datamanager, regularise False) gets no prior
-        mode = "fill" if trained_on_maps and not cameras_distorted(cameras) else "off"
+        mode = DEFAULT_PRIOR if trained_on_maps and not cameras_distorted(cameras) else "off"
     if mode != "off":
         if cameras_distorted(cameras):
             raise MeshError(f"{config_path}: --prior {mode} needs undistorted cameras "
@@ -265,11 +287,11 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
             raise MeshError(f"{maps.root}: no depth/ folder for --prior {mode}; pass --prior-maps or run "
                             f"`mvsa_splat precompute --data {capture.root}`")
         info.update(prior_maps=str(maps.root))
-    max_spread = config.max_spread if config.max_spread is not None else (DEFAULT_MAX_SPREAD if mode == "fill" else 0.0)
+    max_spread = config.max_spread if config.max_spread is not None else (DEFAULT_MAX_SPREAD if mode in ("fill", "fill-agree") else 0.0)
     info.update(prior=mode, max_spread=max_spread)
     model = pipeline.model
     device = next(model.parameters()).device
-    views, priors, dropped, notes, fused_keys = [], [], [], set(), set()
+    views, priors, dropped, spread_depths, notes, fused_keys = [], [], [], [], set(), set()
     for index in track(range(0, len(cameras), every), description="rendering views"):
         camera = cameras[index : index + 1].to(device)
         with torch.no_grad():
@@ -280,14 +302,13 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         alpha = rendered["accumulation"][..., 0].float().cpu().numpy()
         low_alpha = (depth > 0) & (alpha < config.min_alpha)
         spread = rendered.get("depth_spread")
-        if max_spread > 0 and spread is not None:
-            spread_out = (depth > 0) & ~low_alpha & (spread[..., 0].float().cpu().numpy() > max_spread)
-        else:
-            spread_out = np.zeros_like(low_alpha)
+        spread = spread[..., 0].float().cpu().numpy() if spread is not None else np.zeros_like(depth)
+        spread_out = (depth > 0) & ~low_alpha & (spread > max_spread) if max_spread > 0 else np.zeros_like(low_alpha)
         filters["rendered_pixels"] = filters.get("rendered_pixels", 0) + int((depth > 0).sum())
         filters["removed_by_alpha"] = filters.get("removed_by_alpha", 0) + int(low_alpha.sum())
         filters["removed_by_spread"] = filters.get("removed_by_spread", 0) + int(spread_out.sum())
         dropped.append(low_alpha | spread_out | ~(depth > 0))
+        spread_depths.append(np.where(spread_out, depth, 0.0).astype(np.float32))
         depth = np.where(low_alpha | spread_out, 0.0, depth).astype(np.float32)
         image = (rendered["rgb"].clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
         K = camera.get_intrinsics_matrices()[0].cpu().numpy().astype(np.float64)  # +0.5 pixel centres
@@ -301,7 +322,7 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
     for note in sorted(notes):
         print(f"mvsa_splat mesh: note: {note}")
     info.update(depth_fused=sorted(fused_keys), notes=sorted(notes))
-    return views, (priors if maps is not None else None), dropped, mode
+    return views, (priors if maps is not None else None), dropped, spread_depths, mode
 
 
 def _cut_confidence(views: list[DepthView], min_confidence: float) -> tuple[list[DepthView], int]:
@@ -319,22 +340,25 @@ def _cut_confidence(views: list[DepthView], min_confidence: float) -> tuple[list
     return cut, removed
 
 
-def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray], mode: str,
-                tolerance: float, min_confidence: float = 0.0) -> tuple[list[DepthView], int]:
-    """--prior fill / agree: each view's depth with the prior's where the splat's render was dropped
-    (fill) or where the two agree (agree); how many pixels took it. Filled views carry a confidence
-    (the prior's where it filled, 1 on the splat's pixels), so that the fusion defaults are measured
-    on the confident surface, as for --from-depths."""
+def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray], spread_depths: list[np.ndarray],
+                mode: str, tolerance: float, min_confidence: float = 0.0) -> tuple[list[DepthView], int]:
+    """--prior fill / agree / fill-agree: each view's depth with the prior's where the splat's render
+    was dropped (fill) and/or where the two agree (agree); how many pixels took it. A prior below
+    ``min_confidence`` fills nothing; a pixel dropped for its spread then keeps the splat's depth. Filled views carry a
+    confidence (the prior's where it filled, 1 on the splat's pixels), so that the fusion defaults
+    are measured on the confident surface, as for --from-depths."""
     out, used = [], 0
-    for view, prior, hole in zip(views, priors, dropped):
+    for view, prior, hole, spread_depth in zip(views, priors, dropped, spread_depths):
         if prior is None:
             out.append(view)
             continue
         prior_depth, prior_confidence = prior
-        if mode == "fill":
+        if mode == "fill-agree":  # the splat's kept pixels take the prior's depth where the two agree
+            view = replace(view, depth=prior_where_agreeing(view.depth, prior_depth, tolerance)[0])
+        if mode in ("fill", "fill-agree"):
             if min_confidence > 0 and prior_confidence is not None:
                 prior_depth = np.where(prior_confidence >= min_confidence, prior_depth, 0.0)
-            depth, count = prior_where_dropped(view.depth, hole, prior_depth)
+            depth, count = prior_where_dropped(view.depth, hole, prior_depth, fallback=spread_depth)
             confidence = None
             if prior_confidence is not None:
                 confidence = np.where(hole & (prior_depth > 0), prior_confidence, 1.0).astype(np.float32)
@@ -380,6 +404,10 @@ def _consistency_views(config: MeshConfig) -> int:
     return RENDERED_CONSISTENCY_VIEWS if config.load_config is not None else MAPS_CONSISTENCY_VIEWS
 
 
+def _prior_min_confidence(config: MeshConfig) -> float:
+    return DEFAULT_PRIOR_MIN_CONFIDENCE if config.prior_min_confidence is None else config.prior_min_confidence
+
+
 def _settings(config: MeshConfig) -> dict:
     return {key: (str(value) if isinstance(value, Path) else value) for key, value in asdict(config).items()}
 
@@ -392,14 +420,21 @@ def run(config: MeshConfig) -> Path:
         _consistency_views(config), config.consistency_neighbours, config.consistency_tol, config.consistency_px
     )
     consistency.check()
-    if config.prior in ("agree", "fill") and config.load_config is None:
+    if config.prior in ("agree", "fill", "fill-agree") and config.load_config is None:
         raise MeshError(f"--prior {config.prior} combines a trained model's rendered surface with its maps; it needs --load-config")
     if config.max_spread is not None and config.max_spread < 0:
         raise MeshError(f"--max-spread {config.max_spread}: must be >= 0 (0 = off; a relative depth spread, e.g. {DEFAULT_MAX_SPREAD})")
+    if not 0.0 <= _prior_min_confidence(config) <= 1.0:
+        raise MeshError(f"--prior-min-confidence {config.prior_min_confidence}: must be in [0, 1] (an MVSA confidence)")
+    for name in ("voxel_size", "sdf_trunc", "max_depth"):
+        value = getattr(config, name)
+        if value is not None and not value > 0:
+            raise MeshError(f"--{name.replace('_', '-')} {value}: must be > 0 (capture units), or left out for the default")
     if config.prior_tol <= 0:
         raise MeshError(f"--prior-tol {config.prior_tol}: must be > 0 (a relative depth tolerance, e.g. 0.02)")
     info: dict = {"method": config.method, "units": "capture units", "frame": "capture world frame"}
-    info["settings"] = _settings(config) | {"consistency_views": consistency.min_views}
+    info["settings"] = _settings(config) | {"consistency_views": consistency.min_views,
+                                            "prior_min_confidence": _prior_min_confidence(config)}
     filters: dict = {}
     metres_per_unit = config.metres_per_unit
     priors = None
@@ -420,7 +455,7 @@ def run(config: MeshConfig) -> Path:
         assert config.load_config is not None
         if metres_per_unit is None:
             metres_per_unit = _metres_per_unit_of_run(config.load_config)
-        views, priors, dropped, prior_mode = _rendered_views(config.load_config, every, config, info, filters)
+        views, priors, dropped, spread_depths, prior_mode = _rendered_views(config.load_config, every, config, info, filters)
         info.update(source=f"trained model {config.load_config}", min_alpha=config.min_alpha)
         output = config.output or config.load_config.parent / f"mesh_{config.method}.ply"
 
@@ -428,8 +463,8 @@ def run(config: MeshConfig) -> Path:
     filters["removed_by_consistency"] = consistency_stats["removed_pixels"]
     paper_scale = metres_per_unit if config.defaults == "paper" else None
     if priors is not None:
-        views, filters["prior_pixels"] = _with_prior(views, priors, dropped, prior_mode, config.prior_tol,
-                                                     config.prior_min_confidence)
+        views, filters["prior_pixels"] = _with_prior(views, priors, dropped, spread_depths, prior_mode,
+                                                     config.prior_tol, _prior_min_confidence(config))
     # after the prior's pixels: the defaults describe the surface that is fused
     params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, paper_scale)
     filters["fused_pixels"] = sum(int((clean_depth(v.depth) > 0).sum()) for v in views)
