@@ -50,8 +50,13 @@ __all__ = ["ClassicalConfig", "Classical", "complete_depth", "CompletionInputs"]
 class ClassicalConfig:
     """Settings of the weights-free estimator (sweep, segments, planar prior, re-scoring)."""
 
-    sweep: PlaneSweepConfig = field(default_factory=PlaneSweepConfig)
-    """The plane sweep that gives the confident depths (default: its own, matching on a 160x120 grid)."""
+    sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(top_k=2))
+    """The plane sweep that gives the confident depths: matching on a 160x120 grid as ``--model planesweep``,
+    but the mean of the best 2 sources' NCC instead of 3. The edges that seed the planes are often seen by
+    only 2 of the sources (16-view synthetic orbits: 29 % of frame 10's pixels are seen by 3 of its 7 sources);
+    with 3 the third is an unseen source (-1) and the true depth cannot reach ``confident_score``, so the
+    winner is a depth where some other edge matches. Room/none 16 views 320x240, all 16 frames (tau of the
+    completed depth): 50.1 % with 3, 62.0 % with 2; objects/none 43.9 vs 42.8 % (noise of the plane fits)."""
     max_completion_pixels: int = 320 * 240
     """Segments, planes and re-scoring run on a grid of at most this many pixels (aspect kept); the
     planes are then evaluated at the input resolution."""
@@ -82,6 +87,9 @@ class ClassicalConfig:
     """... and, after the first plane of a segment, this fraction of the segment's confident points."""
     hypotheses: int = 96
     """RANSAC hypotheses per segment and plane."""
+    behind_weight: float = 0.0
+    """A RANSAC hypothesis loses this many votes per seed clearly behind it (free space: a face can have
+    foreground depths on its border, never depths behind it; mvsa.classical_planes.fit_planes)."""
     neighbour_planes: int = 6
     """Each segment also tries the first plane of up to this many adjacent segments."""
     cost_truncation: float = 0.08
@@ -177,7 +185,8 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
             break
         sub = remaining.nonzero().squeeze(1)
         fit = fit_planes(group[sub], x[sub], y[sub], rho[sub], num_segments, config.plane_threshold,
-                         config.hypotheses, config.min_plane_points, generator=generator)
+                         config.hypotheses, config.min_plane_points, generator=generator,
+                         behind_weight=config.behind_weight)
         support = fit.support
         if round_index > 0:  # later planes must explain a real share of their segment
             support = torch.where(support >= config.min_plane_fraction * per_segment, support,

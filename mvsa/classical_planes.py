@@ -57,8 +57,15 @@ def fit_planes(
     min_points: int = 12,
     max_scored: int = 24000,
     generator: torch.Generator | None = None,
+    behind_weight: float = 0.0,
+    behind_factor: float = 3.0,
 ) -> PlaneFit:
-    """One RANSAC plane per group (see the module docstring); ``threshold`` is the relative residual."""
+    """One RANSAC plane per group (see the module docstring); ``threshold`` is the relative residual.
+
+    ``behind_weight``: a hypothesis also loses this many votes per point that lies clearly *behind* it
+    (farther than the plane by more than ``behind_factor`` x ``threshold``): a visible face hides what is
+    behind it, so its own edge depths can be in front of its plane (occluders, the foreground depths
+    the sweep's window spreads over the face's border) but not behind it."""
     device = x.device
     f64 = torch.float64
     x, y, rho = x.to(f64), y.to(f64), rho.to(f64)
@@ -84,6 +91,8 @@ def fit_planes(
         scored = scored[keep]
     residual = (rows[scored, None, :] * theta_h[group[scored]]).sum(-1) - 1.0  # [n, H] relative
     votes = (residual.abs() < threshold).to(f64)
+    if behind_weight > 0:  # the plane point is nearer than the seed: the plane would hide the seed
+        votes = votes - behind_weight * (residual > behind_factor * threshold).to(f64)
     support_h = torch.zeros(groups, hypotheses, dtype=f64, device=device).index_add_(0, group[scored], votes)
     support_h = torch.where(ok, support_h, torch.full_like(support_h, -1.0))
     best = support_h.argmax(1)  # [G]

@@ -92,6 +92,23 @@ def test_ransac_planes_ignore_outliers_and_are_scale_free():
     np.testing.assert_allclose(scaled.theta[0].numpy(), theta.numpy() / 37.0, rtol=1e-6, atol=1e-12)
 
 
+def test_ransac_free_space_prefers_the_plane_nothing_is_behind():
+    """A face's border can carry foreground depths (occluders, the sweep's window spreading them) but no
+    depth behind the face: with ``behind_weight`` the farther plane wins even with fewer inliers."""
+    g = torch.Generator().manual_seed(2)
+    n = 300
+    x, y = torch.rand(n, generator=g, dtype=torch.float64) - 0.5, torch.rand(n, generator=g, dtype=torch.float64) - 0.5
+    back = torch.tensor([0.05, 0.0, 0.25], dtype=torch.float64)  # the face: 1 / z = 0.05 x + 0.25
+    front = torch.tensor([0.0, 0.1, 0.5], dtype=torch.float64)  # an occluder twice as near
+    rho = torch.where(torch.arange(n) < 180, front[0] * x + front[1] * y + front[2], back[0] * x + back[1] * y + back[2])
+    group = torch.zeros(n, dtype=torch.long)
+    plain = fit_planes(group, x, y, rho, 1, generator=torch.Generator().manual_seed(0))
+    np.testing.assert_allclose(plain.theta[0].numpy(), front.numpy(), atol=1e-9)  # the majority
+    free = fit_planes(group, x, y, rho, 1, generator=torch.Generator().manual_seed(0), behind_weight=1.0)
+    np.testing.assert_allclose(free.theta[0].numpy(), back.numpy(), atol=1e-9)
+    assert int(free.support[0]) == 120 and not free.inlier[:180].any()
+
+
 @pytest.mark.parametrize("name", ["box", "room"])
 def test_textureless_faces_get_their_planes(name):
     if name == "box":
@@ -193,3 +210,37 @@ def test_precompute_model_classical_writes_maps(tmp_path):
     assert depth.shape == (48, 64) and (depth > 0).mean() > 0.9
     confidence = folder.load_confidence("frame_00001", depth.shape)
     assert 0.0 < confidence.mean() < 1.0  # earned per pixel from the other views, not 1 by construction
+
+
+def test_sweep_seeds_points_that_only_two_sources_see():
+    """Classical's sweep averages the best 2 sources: a face that only 2 of 4 sources see (the other two look
+    away) still gets confident, right depths; the mean of the best 3 always carries an unseen source (-1)."""
+    from mvsa.planesweep import PlaneSweep
+
+    mesh = _box_scene()
+    renderer = Renderer(mesh, texture="full", nthreads=1)
+    K = pinhole_K(W, H, 70.0)
+    target = np.array([0.2, 1.0, 0.6])
+    eyes = [[-0.5, -2.6, 1.7], [-1.2, -2.5, 1.6], [0.4, -2.5, 1.5], [-0.9, -2.2, 1.5], [0.1, -2.3, 1.6]]
+    away = np.array([0.0, -9.0, 1.0])  # the last two sources look back, out of the room
+    poses = [look_at(np.asarray(e, float), target if i < 3 else away) for i, e in enumerate(eyes)]
+    renders = [renderer.render(K, p, W, H) for p in poses]
+    images = np.stack([r["image"] for r in renders])
+    truth = torch.from_numpy(renders[0]["depth"]).double()
+    stack = np.stack(poses)
+    depth_range = (0.5 * float(truth[truth > 0].min()), 2.0 * float(truth.max()))
+
+    def confident_right(sweep_config):
+        pred = PlaneSweep(sweep_config).predict(images[0], images[1:], K, stack[0], stack[1:],
+                                                depth_range=depth_range, num_refinements=0)
+        score = pred.outputs[-1]["score_bhw"][0]
+        depth = pred.outputs[-1]["depth_bhw"][0].double()
+        ok = (torch.maximum(depth / truth.clamp_min(1e-9), truth / depth) < 1.03) & (truth > 0)
+        return float(((score >= ClassicalConfig().confident_score) & ok).float().mean())
+
+    grid = W * H
+    best2 = ClassicalConfig().sweep
+    assert best2.top_k == 2
+    best2.max_working_pixels = grid
+    assert confident_right(best2) > 0.3
+    assert confident_right(PlaneSweepConfig(top_k=3, max_working_pixels=grid)) < 0.02
