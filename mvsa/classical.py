@@ -5,8 +5,8 @@ an :class:`~mvsa.prediction.MVSAPrediction`. A plane sweep alone only finds dept
 texture (edges of painted walls, CAD-like objects); this estimator fills the faces between the
 edges with planar priors, in the spirit of ACMP's planar priors from confident points:
 
-1. **sweep**: :class:`mvsa.planesweep.PlaneSweep` (pose-heuristic range, cascade); its aggregated
-   NCC says where its depth is *confident* (``confident_score``);
+1. **sweep**: :class:`mvsa.planesweep.PlaneSweep` (pose-heuristic range, cascade, mean NCC of the
+   best 2 sources); its aggregated NCC says where its depth is *confident* (``confident_score``);
 2. **segments**: the reference image is cut into 4-connected regions of near-constant colour
    (:mod:`mvsa.classical_segments`): on a weakly textured face, the face;
 3. **planar prior**: per segment, RANSAC + least-squares planes of the confident depths in inverse
