@@ -56,6 +56,10 @@ class PlaneSweepConfig:
     """Side of the square NCC window on the working grid (odd)."""
     top_k: int = 3
     """Average of the ``top_k`` best source NCCs per pixel and plane (robust to occlusion)."""
+    min_seen: int = 0
+    """0: an unseen source (plane point behind it or outside its image) is one of the ``top_k`` with NCC -1.
+    1 <= min_seen < top_k: the mean of the best ``top_k`` among the sources that see the point, over at least
+    ``min_seen`` of them (-1 for each missing one): points that only ``min_seen`` sources see can still match."""
     backend: Literal["auto", "numba", "torch"] = "auto"
     """auto: the fused numba kernel (mvsa.planesweep_fused) where numba is installed, else PyTorch, one
     plane at a time (a few [sources, h, w] buffers); both give the same scores to float32 rounding."""
@@ -185,7 +189,8 @@ class PlaneSweep:
                                                 grid_units=False)
                 kernel(src_grey[b, :, 0].contiguous().numpy(), ref_grey[b, 0].contiguous().numpy(),
                        mean_r[b].double().numpy(), var_r[b].double().numpy(), inv_count.double().numpy(),
-                       cols.numpy(), rows.numpy(), top_k, size, cfg.variance_eps, _numba_threads(), scores[b].numpy())
+                       cols.numpy(), rows.numpy(), top_k, size, cfg.variance_eps, _numba_threads(), scores[b].numpy(),
+                       cfg.min_seen)
             return self._winner_take_all(scores, planes)
         buffers = _SweepBuffers(num_src, height, width, top_k)
         for b in range(batch):
@@ -197,7 +202,7 @@ class PlaneSweep:
                 ncc = self._plane_ncc(
                     src, ref, mean_r[b], var_r[b], inv_count, cols[d], rows[d], bool(in_front[d]),
                     bool(inside[d]), buffers)  # [M, h, w]
-                _mean_top_k(ncc, top_k, scores[b, d], buffers)
+                _mean_top_k(ncc, top_k, scores[b, d], buffers, cfg.min_seen)
         return self._winner_take_all(scores, planes)
 
     def _plane_ncc(self, src, ref, mean_r, var_r, inv_count, cols, rows, in_front: bool, inside: bool,
@@ -451,13 +456,21 @@ def _fused_kernel():
     return _FUSED[0]
 
 
-def _mean_top_k(ncc: torch.Tensor, top_k: int, out: torch.Tensor, buf: _SweepBuffers) -> None:
-    """Mean over the ``top_k`` largest of ``ncc`` [M, h, w] along M, into ``out`` [h, w].
+def _mean_top_k(ncc: torch.Tensor, top_k: int, out: torch.Tensor, buf: _SweepBuffers, min_seen: int = 0) -> None:
+    """Mean over the ``top_k`` largest of ``ncc`` [M, h, w] along M, into ``out`` [h, w] (with ``min_seen``:
+    over the seen ones among them, at least ``min_seen``; see ``PlaneSweepConfig.min_seen``).
 
     An insertion network of max/min on [h, w] slices (2 top_k - 1 ops per source) instead of
     ``topk``, which is several times slower on CPU for these shapes; ``ncc`` is overwritten.
     """
     num_src = ncc.shape[0]
+    if 1 <= min_seen < min(top_k, num_src):
+        best = ncc.topk(min(top_k, num_src), dim=0).values  # [k, h, w]
+        seen = best > -1.0  # an unseen source is exactly -1
+        count = seen.sum(0)
+        total = torch.where(seen, best, torch.zeros_like(best)).sum(0) - (min_seen - count).clamp_min(0)
+        torch.div(total, count.clamp_min(min_seen), out=out)
+        return
     if top_k >= num_src:
         torch.mean(ncc, dim=0, out=out)
         return

@@ -33,6 +33,7 @@ def sweep_scores(
     variance_eps: float,
     threads: int,  # numba.get_num_threads() (called outside: inside, it would stop the cache)
     out: np.ndarray,  # [D, h, w] float32: mean of the top_k NCCs
+    min_seen: int = 0,  # >= 1 and < top_k: mean over the seen ones of the top_k, at least min_seen (-1 pads)
 ) -> None:
     num_planes, num_src = cols.shape[0], cols.shape[1]
     height, width = ref.shape
@@ -73,12 +74,26 @@ def sweep_scores(
                     if y >= 0:
                         _ncc_row(colsum, mean_r[y], var_r[y], inv_count[y], seen[y % size], variance_eps,
                                  tops[y])
-            for y in range(height):
-                for x in range(width):
-                    total = tops[y, x, 0]
-                    for j in range(1, k):
-                        total += tops[y, x, j]
-                    out[d, y, x] = total / k
+            if min_seen < 1 or min_seen >= k:
+                for y in range(height):
+                    for x in range(width):
+                        total = tops[y, x, 0]
+                        for j in range(1, k):
+                            total += tops[y, x, j]
+                        out[d, y, x] = total / k
+            else:  # an unseen source is exactly -1 (NCC with the variance floor is > -1)
+                for y in range(height):
+                    for x in range(width):
+                        total = np.float32(0.0)
+                        count = 0
+                        for j in range(k):
+                            if tops[y, x, j] > -1.0:
+                                total += tops[y, x, j]
+                                count += 1
+                        if count < min_seen:
+                            total -= np.float32(min_seen - count)
+                            count = min_seen
+                        out[d, y, x] = total / count
 
 
 @nb.njit(cache=True, nogil=True, inline="always")

@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -50,7 +52,14 @@ def _reference_scores(ref, src, K, KR, Kt, planes, cfg: PlaneSweepConfig) -> tor
         var_s = (window_mean(warped**2) - mean_s**2).clamp_min(0) + cfg.variance_eps
         ncc = (window_mean(warped * ref) - mean_s * mean_r) / torch.sqrt(var_s * var_r)
         ncc = torch.where(seen[:, None], ncc, torch.full_like(ncc, -1.0))[:, 0]  # [M, h, w]
-        out.append(ncc.topk(min(cfg.top_k, num_src), dim=0).values.mean(0))
+        k = min(cfg.top_k, num_src)
+        if 1 <= cfg.min_seen < k:  # the best k among the sources that see the point, at least min_seen
+            best = torch.where(seen, ncc, torch.full_like(ncc, -math.inf)).topk(k, dim=0).values
+            count = torch.isfinite(best).sum(0)
+            total = torch.where(torch.isfinite(best), best, torch.zeros_like(best)).sum(0)
+            out.append((total - (cfg.min_seen - count).clamp_min(0)) / count.clamp_min(cfg.min_seen))
+            continue
+        out.append(ncc.topk(k, dim=0).values.mean(0))
     return torch.stack(out).float()
 
 
@@ -72,12 +81,13 @@ def _scene(seed: int = 0):
     return ref, src, K, KR, Kt, planes
 
 
+@pytest.mark.parametrize("min_seen", [0, 2])
 @pytest.mark.parametrize("backend", ["torch", "numba"])
-def test_sweep_scores_match_the_plain_formula(backend):
+def test_sweep_scores_match_the_plain_formula(backend, min_seen):
     if backend == "numba" and _fused_kernel() is None:
         pytest.skip("numba is not installed here (the PyTorch path is the fallback)")
     ref, src, K, KR, Kt, planes = _scene()
-    cfg = PlaneSweepConfig(num_planes=planes.numel(), backend=backend)
+    cfg = PlaneSweepConfig(num_planes=planes.numel(), backend=backend, min_seen=min_seen)
     sweep = PlaneSweep(cfg)
     depth, score = sweep._sweep(ref[None].float(), src[None].float(), K[None], (KR[None], Kt[None]), planes[None])
     # the scores behind the winner-take-all, recomputed from its output: the best plane's score
