@@ -87,9 +87,12 @@ class ClassicalConfig:
     """... and, after the first plane of a segment, this fraction of the segment's confident points."""
     hypotheses: int = 96
     """RANSAC hypotheses per segment and plane."""
-    behind_weight: float = 0.0
+    behind_weight: float = 0.25
     """A RANSAC hypothesis loses this many votes per seed clearly behind it (free space: a face can have
-    foreground depths on its border, never depths behind it; mvsa.classical_planes.fit_planes)."""
+    foreground depths on its border, never depths behind it; mvsa.classical_planes.fit_planes). 16 views
+    320x240, tau of the completed depth, RANSAC seeds 0/1/2: room/none 62.0/-/61.3 % with 0, 63.2/66.9/62.7 %
+    with 0.25; objects/none 42.8/41.2/40.8 vs 47.3/46.1/43.9 %; seed 0, even frames: room/low 60.0 vs 64.1,
+    objects/low 57.2 vs 56.3, objects/full 72.6 vs 72.3 % (0.5 and 1 were no better on room/objects none)."""
     neighbour_planes: int = 6
     """Each segment also tries the first plane of up to this many adjacent segments."""
     cost_truncation: float = 0.08
