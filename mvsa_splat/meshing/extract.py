@@ -74,7 +74,10 @@ DEFAULT_MAX_SPREAD = 0.04
 - outdoor, oracle: none 0.507 / 0.616; 0.02 0.498 / 0.628; 0.04 0.526 / 0.632 (fusion 0.468 / 0.617).
 - outdoor, plane sweep: none 0.430 / 0.626; 0.02 0.306 / 0.438; 0.04 0.324 / 0.457 (fusion 0.306 / 0.473):
   the far, thick background is dropped and the unconfident sweep fills it badly.
-- room: equal within 0.01 (oracle 0.96 / 0.995; plane sweep 0.79 / 0.88)."""
+- room: equal within 0.01 (oracle 0.96 / 0.995; plane sweep 0.79 / 0.88).
+With --prior fill-agree (plane-sweep maps; 0.04 / 0.08 / 0.15): objects 0.917 / 0.973, 0.897 / 0.965, 0.874 /
+0.950 (fusion 0.913 / 0.970); outdoor 0.336 / 0.462, 0.389 / 0.541, 0.412 / 0.585 (fusion 0.306 / 0.473);
+oracle maps within 0.01. No value has both above the fusion; 0.04 keeps objects there."""
 
 
 DEFAULT_PRIOR = "fill-agree"
