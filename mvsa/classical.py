@@ -57,6 +57,12 @@ class ClassicalConfig:
     with 3 the third is an unseen source (-1) and the true depth cannot reach ``confident_score``, so the
     winner is a depth where some other edge matches. Room/none 16 views 320x240, all 16 frames (tau of the
     completed depth): 50.1 % with 3, 62.0 % with 2; objects/none 43.9 vs 42.8 % (noise of the plane fits)."""
+    fill_sweep: PlaneSweepConfig | None = field(default_factory=PlaneSweepConfig)
+    """A second sweep (default: ``--model planesweep``'s, best 3 sources) whose depth is the sweep's candidate in
+    the selection and the fallback where no plane is chosen (None: the seeding sweep's own depth). The best-2
+    mean finds more seeds but is noisier on texture: objects/full 16 views, even frames, tau 72.3 % with the
+    seeding sweep's depth, 75.6 % with this one; room/none 60.0 vs 59.6, objects/none 46.4 vs 47.8, room/low
+    64.1 vs 63.8 %; one more sweep per frame (+0.2-0.4 s on 2 cores at 320x240)."""
     max_completion_pixels: int = 320 * 240
     """Segments, planes and re-scoring run on a grid of at most this many pixels (aspect kept); the
     planes are then evaluated at the input resolution."""
@@ -122,6 +128,7 @@ class CompletionInputs:
     sweep_depth: torch.Tensor  # [h, w] > 0
     sweep_score: torch.Tensor  # [h, w] aggregated NCC in [-1, 1]
     depth_range: tuple[float, float]
+    fill_depth: torch.Tensor | None = None  # [h, w] the sweep candidate's depth (None: sweep_depth)
 
 
 def _working_size(height: int, width: int, max_pixels: int) -> tuple[int, int]:
@@ -247,7 +254,7 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[st
         per_pixel = table[segments.clamp_min(0)]  # [h, w, C]
         per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))
         slots += list(per_pixel.permute(2, 0, 1))
-    sweep = inputs.sweep_depth.double()
+    sweep = (inputs.sweep_depth if inputs.fill_depth is None else inputs.fill_depth).double()
     warp = depth_warp(inputs.K, inputs.src_K, inputs.world_T_cam, inputs.src_world_T_cam, h, w,
                       float(sweep[sweep > 0].median()) if bool((sweep > 0).any()) else 1.0)
     depths = [plane_depth(planes) for planes in slots] + [sweep]
@@ -293,6 +300,7 @@ class Classical:
         if self.config.cost_window % 2 != 1:
             raise PlaneSweepInputError(f"cost_window must be odd, got {self.config.cost_window}")
         self.sweep = PlaneSweep(self.config.sweep)
+        self.fill_sweep = None if self.config.fill_sweep is None else PlaneSweep(self.config.fill_sweep)
 
     @torch.no_grad()
     def predict(
@@ -335,7 +343,15 @@ class Classical:
         refs_c = _resize(refs, (h, w))
         srcs_c = _resize(srcs.flatten(0, 1), (h, w)).view(batch, num_src, 3, h, w)
         K_c, src_K_c = resize_intrinsics(K, (H, W), (h, w)), resize_intrinsics(src_K, (H, W), (h, w))
-        full_sweep = swept.depth.to(device)
+        fill_depth = [None] * batch
+        if self.fill_sweep is not None:
+            filled = self.fill_sweep.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam,
+                                             depth_range=depth_range, num_refinements=num_refinements, src_K=src_K)
+            fill_depth = torch.exp(_resize(torch.log(filled.outputs[-1]["depth_bhw"]).unsqueeze(1).to(device), (h, w)))[:, 0]
+            swept_depth = filled.depth
+        else:
+            swept_depth = swept.depth
+        full_sweep = swept_depth.to(device)
         full_sweep = full_sweep[None] if unbatched else full_sweep
         rays_full = camera_rays(K, H, W)  # [B, H, W, 3]
 
@@ -343,7 +359,7 @@ class Classical:
         for b in range(batch):
             lo, hi = (float(v.reshape(-1)[b if v.numel() > 1 else 0]) for v in swept.depth_ranges[0])
             inputs = CompletionInputs(refs_c[b], srcs_c[b], K_c[b], src_K_c[b], ref_pose[b], src_pose[b],
-                                      sweep_depth[b], sweep_score[b], (lo, hi))
+                                      sweep_depth[b], sweep_score[b], (lo, hi), fill_depth[b])
             done = complete_depth(inputs, cfg)
             for key, name in (("depth", "depth_bhw"), ("cost", "cost_bhw"), ("from_prior", "from_prior_bhw"),
                               ("segments", "segments_bhw")):

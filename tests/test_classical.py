@@ -244,3 +244,24 @@ def test_sweep_seeds_points_that_only_two_sources_see():
     best2.max_working_pixels = grid
     assert confident_right(best2) > 0.3
     assert confident_right(PlaneSweepConfig(top_k=3, max_working_pixels=grid)) < 0.02
+
+
+def test_fill_sweep_gives_the_depth_where_no_plane_is_chosen():
+    from mvsa.planesweep import PlaneSweep
+
+    eyes = [[-1.2, -2.5, 1.6], [-0.5, -2.6, 1.7], [0.4, -2.5, 1.5], [1.1, -2.4, 1.7], [-0.9, -2.2, 1.5]]
+    K, views = _views(_box_scene(), eyes, [0.2, 1.0, 0.6])
+    ref, srcs = views[0][0], np.stack([v[0] for v in views[1:]])
+    poses = np.stack([v[2] for v in views])
+    fill = PlaneSweepConfig(num_planes=40, top_k=3, max_working_pixels=W * H)
+    config = ClassicalConfig(sweep=PlaneSweepConfig(num_planes=48, top_k=2, max_working_pixels=W * H), fill_sweep=fill)
+    pred = Classical(config).predict(ref, srcs, K, poses[0], poses[1:])
+    own = Classical(ClassicalConfig(sweep=config.sweep, fill_sweep=None)).predict(ref, srcs, K, poses[0], poses[1:])
+    filled = PlaneSweep(fill).predict(ref, srcs, K, poses[0], poses[1:]).depth
+    swept = pred.outputs[-2]["depth_bhw"][0]
+    rest = ~pred.outputs[-1]["from_prior_bhw"][0]  # the completion grid is the input grid here
+    assert rest.float().mean() > 0.05
+    torch.testing.assert_close(pred.depth[rest], filled[rest])
+    assert not torch.allclose(filled[rest], swept[rest])  # ... which is not the seeding sweep's depth
+    own_rest = ~own.outputs[-1]["from_prior_bhw"][0]
+    torch.testing.assert_close(own.depth[own_rest], swept[own_rest])
