@@ -99,6 +99,10 @@ the spread-dropped pixels keeping the splat's depth, 0.366 / 0.525 with them lef
 0.620). Raise it for captures with a far, weakly matched background."""
 
 
+FILL_MODES = ("fill", "fill-agree")
+"""The --prior modes that fill the pixels the alpha / spread filters dropped."""
+
+
 class MeshError(ValueError):
     """The inputs of `mvsa_splat mesh` are unusable (named file, and what to do)."""
 
@@ -251,9 +255,10 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
     """Render the training views of a trained model, as views in the capture's frame and units.
 
     Returns ``(views, priors, dropped, spread_depths, prior_mode)``: ``priors`` [H, W] per view (None
-    where a view has no map) when the prior is used, else None; ``dropped`` [H, W] bool per view, the
-    pixels the alpha and spread filters removed; ``spread_depths`` [H, W] per view, the rendered depth
-    the spread filter removed (0 elsewhere); ``prior_mode`` what ``--prior`` resolved to. Counts what
+    where a view has no map) when the prior is used, else None; with a prior, ``dropped`` [H, W] bool
+    per view, the pixels the alpha and spread filters removed, and ``spread_depths`` [H, W] per view,
+    the rendered depth the spread filter removed (0 elsewhere; both empty lists without a prior);
+    ``prior_mode`` what ``--prior`` resolved to. Counts what
     the filters removed into ``filters``.
     """
     import torch
@@ -290,7 +295,7 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
             raise MeshError(f"{maps.root}: no depth/ folder for --prior {mode}; pass --prior-maps or run "
                             f"`mvsa_splat precompute --data {capture.root}`")
         info.update(prior_maps=str(maps.root))
-    max_spread = config.max_spread if config.max_spread is not None else (DEFAULT_MAX_SPREAD if mode in ("fill", "fill-agree") else 0.0)
+    max_spread = config.max_spread if config.max_spread is not None else (DEFAULT_MAX_SPREAD if mode in FILL_MODES else 0.0)
     info.update(prior=mode, max_spread=max_spread)
     model = pipeline.model
     device = next(model.parameters()).device
@@ -310,8 +315,9 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         filters["rendered_pixels"] = filters.get("rendered_pixels", 0) + int((depth > 0).sum())
         filters["removed_by_alpha"] = filters.get("removed_by_alpha", 0) + int(low_alpha.sum())
         filters["removed_by_spread"] = filters.get("removed_by_spread", 0) + int(spread_out.sum())
-        dropped.append(low_alpha | spread_out | ~(depth > 0))
-        spread_depths.append(np.where(spread_out, depth, 0.0).astype(np.float32))
+        if maps is not None:  # what the prior may fill: only kept when there is one
+            dropped.append(low_alpha | spread_out | ~(depth > 0))
+            spread_depths.append(np.where(spread_out, depth, 0.0).astype(np.float32))
         depth = np.where(low_alpha | spread_out, 0.0, depth).astype(np.float32)
         image = (rendered["rgb"].clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
         K = camera.get_intrinsics_matrices()[0].cpu().numpy().astype(np.float64)  # +0.5 pixel centres
@@ -358,7 +364,7 @@ def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray],
         prior_depth, prior_confidence = prior
         if mode == "fill-agree":  # the splat's kept pixels take the prior's depth where the two agree
             view = replace(view, depth=prior_where_agreeing(view.depth, prior_depth, tolerance)[0])
-        if mode in ("fill", "fill-agree"):
+        if mode in FILL_MODES:
             if min_confidence > 0 and prior_confidence is not None:
                 prior_depth = np.where(prior_confidence >= min_confidence, prior_depth, 0.0)
             depth, count = prior_where_dropped(view.depth, hole, prior_depth, fallback=spread_depth)
