@@ -159,11 +159,13 @@ def test_fill_agree_takes_the_prior_where_it_agrees_and_where_the_splat_was_drop
     spread_depth = np.array([[0.0, 0.0, 2.6, 0.0]], np.float32)
     prior = np.array([[2.03, 2.5, 2.2, 3.0]], np.float32)
     confidence = np.array([[0.9, 0.9, 0.1, 0.9]], np.float32)
-    depths = {}
+    depths, counts = {}, {}
     for mode, min_confidence in (("fill", 0.0), ("agree", 0.0), ("fill-agree", 0.0), ("fill-agree", 0.5)):
         (view,), used = _with_prior([_one_view(splat)], [(prior, confidence)], [dropped], [spread_depth],
                                     mode, tolerance=0.02, min_confidence=min_confidence)
-        depths[mode, min_confidence] = view.depth[0].tolist()
+        depths[mode, min_confidence], counts[mode, min_confidence] = view.depth[0].tolist(), used
+    # the pixels that took the prior's depth: filled, agreeing, both
+    assert counts == {("fill", 0.0): 2, ("agree", 0.0): 1, ("fill-agree", 0.0): 3, ("fill-agree", 0.5): 2}
     np.testing.assert_allclose(depths["fill", 0.0], [2.0, 2.0, 2.2, 3.0])
     np.testing.assert_allclose(depths["agree", 0.0], [2.03, 2.0, 0.0, 0.0])
     np.testing.assert_allclose(depths["fill-agree", 0.0], [2.03, 2.0, 2.2, 3.0])

@@ -363,7 +363,9 @@ def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray],
             continue
         prior_depth, prior_confidence = prior
         if mode == "fill-agree":  # the splat's kept pixels take the prior's depth where the two agree
-            view = replace(view, depth=prior_where_agreeing(view.depth, prior_depth, tolerance)[0])
+            agreed_depth, agreed = prior_where_agreeing(view.depth, prior_depth, tolerance)
+            view = replace(view, depth=agreed_depth)
+            used += agreed
         if mode in FILL_MODES:
             if min_confidence > 0 and prior_confidence is not None:
                 prior_depth = np.where(prior_confidence >= min_confidence, prior_depth, 0.0)
