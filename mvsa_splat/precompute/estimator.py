@@ -8,8 +8,11 @@ features, so that a frame used as a source by several references is encoded once
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import hashlib
 import os
+import sys
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -151,6 +154,34 @@ class FramePrediction:
     depth_ranges: list[tuple[float, float]]
 
 
+_MALLOC_TRIM = None  # glibc's malloc_trim, False where there is none; looked up once
+
+
+def release_freed_heap() -> bool:
+    """Hand the pages glibc keeps from freed blocks back to the OS (``malloc_trim(0)``, every arena).
+
+    A forward of the hero network frees ~0.4 GB of activations; glibc keeps part of it mapped and
+    fragmented, so peak RSS crept up frame after frame over a 40-frame precompute (2.05 GB vs one
+    forward's 1.90 GB). No-op (False) where the C library has no ``malloc_trim`` (macOS, Windows, musl).
+    """
+    global _MALLOC_TRIM
+    if _MALLOC_TRIM is None:
+        _MALLOC_TRIM = False
+        if sys.platform.startswith("linux"):
+            try:
+                libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+                trim = getattr(libc, "malloc_trim", None)
+                if trim is not None:
+                    trim.argtypes, trim.restype = [ctypes.c_size_t], ctypes.c_int
+                    _MALLOC_TRIM = trim
+            except OSError:
+                pass
+    if _MALLOC_TRIM is False:
+        return False
+    _MALLOC_TRIM(0)
+    return True
+
+
 class Estimator:
     """MVSA (hero / dot) or the plane sweep behind one batched call with cached matching features."""
 
@@ -197,7 +228,13 @@ class Estimator:
                 src_imgs.append(torch.stack([img for img, _ in loaded]))
                 src_Ks.append(np.stack([k for _, k in loaded]))
         with timer("predict"):
-            return self._predict(refs, sources, poses, ref_imgs, ref_Ks, src_imgs, src_Ks)
+            predictions = self._predict(refs, sources, poses, ref_imgs, ref_Ks, src_imgs, src_Ks)
+        if self.uses_features and self.device.type == "cpu":
+            # the network's freed activations back to the OS between frames (the plane sweep frees
+            # little and runs a frame in < 1 s: trimming there would only add page faults)
+            with timer("trim heap"):
+                release_freed_heap()
+        return predictions
 
     def _predict(self, refs, sources, poses, ref_imgs, ref_Ks, src_imgs, src_Ks) -> list[FramePrediction]:
         dev = self.device
