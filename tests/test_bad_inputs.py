@@ -436,6 +436,7 @@ def test_mesh_from_depths_blames_a_depth_of_another_aspect_not_the_confidence(ca
     ("--voxel-size", "0", "--voxel-size 0.0: must be > 0"),
     ("--max-depth", "-1", "--max-depth -1.0: must be > 0"),
     ("--prior-min-confidence", "1.5", "--prior-min-confidence 1.5: must be in [0, 1]"),
+    ("--spread-keep-views", "9", "--spread-keep-views 9: must be in [0, --consistency-neighbours 8]"),
 ])
 def test_mesh_refuses_out_of_range_settings_before_any_work(capture, flag, value, says):
     from mvsa_splat.meshing.extract import main

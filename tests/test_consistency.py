@@ -12,6 +12,7 @@ from mvsa_splat.meshing.consistency import (
     ConsistencyError,
     ConsistencySettings,
     filter_consistent,
+    keep_consistent_spread,
     prior_where_agreeing,
     prior_where_dropped,
     surface_fusion_params,
@@ -171,6 +172,29 @@ def test_fill_agree_takes_the_prior_where_it_agrees_and_where_the_splat_was_drop
     np.testing.assert_allclose(depths["fill-agree", 0.0], [2.03, 2.0, 2.2, 3.0])
     # below the confidence the spread pixel keeps the splat's depth; the confident alpha hole is filled
     np.testing.assert_allclose(depths["fill-agree", 0.5], [2.03, 2.0, 2.6, 3.0])
+
+
+def test_spread_pixels_come_back_only_where_the_neighbours_agree():
+    """Two patches the spread filter dropped: one at the plane's true depth (a thick but consistent
+    surface), one at a blend of the plane and a foreground (no view sees anything there)."""
+    views = plane_views()
+    rows, cols = np.mgrid[:HEIGHT, :WIDTH]
+    true_patch = (np.abs(rows - HEIGHT / 2) <= 4) & (np.abs(cols - WIDTH / 2 + 10) <= 4)
+    blend_patch = (np.abs(rows - HEIGHT / 2) <= 4) & (np.abs(cols - WIDTH / 2 - 10) <= 4)
+    spread = np.zeros((HEIGHT, WIDTH), np.float32)
+    spread[true_patch] = views[0].depth[true_patch]
+    spread[blend_patch] = 0.8 * views[0].depth[blend_patch]
+    views[0].depth[true_patch | blend_patch] = 0.0
+    spread_depths = [spread] + [np.zeros_like(v.depth) for v in views[1:]]
+    kept_views, masks, kept = keep_consistent_spread(views, spread_depths, ConsistencySettings(min_views=2))
+    assert masks[0][true_patch].mean() > 0.9 and not masks[0][blend_patch].any()
+    assert kept == int(masks[0].sum()) and not any(m.any() for m in masks[1:])
+    np.testing.assert_array_equal(kept_views[0].depth[masks[0]], spread[masks[0]])
+    assert (kept_views[0].depth[blend_patch] == 0).all()
+    for before, after in zip(views[1:], kept_views[1:]):
+        np.testing.assert_array_equal(before.depth, after.depth)
+    off_views, off_masks, off = keep_consistent_spread(views, spread_depths, ConsistencySettings(min_views=0))
+    assert off == 0 and (off_views[0].depth[true_patch] == 0).all()
 
 
 def test_bad_settings_are_named():

@@ -99,6 +99,9 @@ def test_mesh_of_a_trained_model_has_the_seen_surface_area(trained_mesh):
     # rendered pixels the prior agrees with take the prior's
     assert sidecar["prior"] == "fill-agree" and sidecar["filters"]["removed_by_spread"] > 0
     assert sidecar["filters"]["prior_pixels"] > sidecar["filters"]["removed_by_spread"]
+    # spread pixels that neighbour renders confirm are given back, never more than were dropped
+    assert sidecar["settings"]["spread_keep_views"] == 2
+    assert 0 <= sidecar["filters"]["spread_kept_by_consistency"] <= sidecar["filters"]["removed_by_spread"]
     assert abs(area - seen_area) <= 0.2 * seen_area
 
 

@@ -127,6 +127,35 @@ def filter_consistent(views: Sequence[DepthView], settings: ConsistencySettings)
     return kept_views, {"valid_pixels": sum(valid), "removed_pixels": sum(removed), "removed_per_view": removed}
 
 
+def keep_consistent_spread(
+    views: Sequence[DepthView],
+    spread_depths: Sequence[np.ndarray],  # [H, W] per view: the depth the spread filter removed, 0 elsewhere
+    settings: ConsistencySettings,
+) -> tuple[list[DepthView], list[np.ndarray], int]:
+    """Give back the spread-filtered pixels that ``settings.min_views`` neighbour renders confirm.
+
+    The spread filter drops a pixel whose render blends Gaussians at several depths; at an object's
+    silhouette that blend is a depth no view agrees with, but on a thick, far surface (an outdoor
+    background) the blend is still where every view puts the surface. The check runs on the views
+    with their spread pixels restored, so a restored pixel may be confirmed by a neighbour's restored
+    pixel. Returns ``(views, kept_masks, kept)``: the views with the confirmed pixels' depth back, one
+    [H, W] bool mask per view of those pixels, and how many there were. ``min_views == 0`` keeps none.
+    """
+    settings.check()
+    if settings.min_views == 0 or len(views) < settings.min_views + 1:
+        return list(views), [np.zeros(np.shape(s), bool) for s in spread_depths], 0
+    restored = [replace(v, depth=np.where(clean_depth(s) > 0, clean_depth(s), clean_depth(v.depth)).astype(np.float32))
+                for v, s in zip(views, spread_depths)]
+    out, masks, kept = [], [], 0
+    for view, spread, count in zip(views, spread_depths, support_counts(restored, settings)):
+        spread = clean_depth(spread)
+        keep = (spread > 0) & (count >= settings.min_views)
+        kept += int(keep.sum())
+        masks.append(keep)
+        out.append(replace(view, depth=np.where(keep, spread, clean_depth(view.depth)).astype(np.float32)))
+    return out, masks, kept
+
+
 def prior_where_agreeing(
     depth: np.ndarray,  # [H, W] the splat's surface depth, capture units, 0 = invalid
     prior: np.ndarray,  # [H, W] the prior's depth at the same pixels, capture units, 0 = invalid

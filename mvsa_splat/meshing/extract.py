@@ -38,6 +38,7 @@ from mvsa_splat.captures.selection import parse_every
 from mvsa_splat.meshing.consistency import (
     ConsistencySettings,
     filter_consistent,
+    keep_consistent_spread,
     prior_where_agreeing,
     prior_where_dropped,
     surface_fusion_params,
@@ -97,6 +98,20 @@ the spread-dropped pixels keeping the splat's depth, 0.366 / 0.525 with them lef
 0.621), but objects' plane-sweep edges need even unconfident MVSA depths (0: 0.916 / 0.972; 0.15:
 0.887 / 0.960; 0.3: 0.876 / 0.951) and outdoor with oracle maps too (0: 0.526 / 0.632; 0.15: 0.507 /
 0.620). Raise it for captures with a far, weakly matched background."""
+
+
+DEFAULT_SPREAD_KEEP_VIEWS = 2
+"""--spread-keep-views default: a pixel the spread filter dropped keeps the splat's depth when this many
+neighbour renders agree with it (the --consistency-tol / -px / -neighbours check). Measured with
+benchmarks/bench_geometry.py (24 views 128x96, 600 iterations, fill-agree, --max-spread 0.04; F@1 % / F@2 % of
+the same trained models, fusion of the maps in brackets); 0 / 1 / 2 / 3:
+- outdoor, plane sweep: 0.336 / 0.462, 0.425 / 0.607, 0.402 / 0.590, 0.392 / 0.566 (0.306 / 0.473); chamfer
+  10.73, 5.49, 5.66, 7.02 (plain Splatfacto 8.51): the thick far background is a surface every view agrees on;
+- objects, plane sweep: 0.917 / 0.973, 0.908 / 0.970, 0.915 / 0.972, 0.915 / 0.972 (0.913 / 0.970): the
+  silhouettes' blends find no support, so they still take the prior;
+- outdoor, oracle: 0.499 / 0.655, 0.502 / 0.654, 0.494 / 0.656, 0.487 / 0.650 (0.468 / 0.617);
+- room and objects, oracle: within 0.002. A 2 % tolerance with 1 view: outdoor plane sweep 0.432 / 0.622,
+  objects plane sweep 0.898 / 0.966 (below the fusion)."""
 
 
 FILL_MODES = ("fill", "fill-agree")
@@ -159,6 +174,10 @@ class MeshConfig:
     """--prior fill takes the MVSA depth only where its confidence is at least this; a pixel dropped
     for its spread where the MVSA depth is less confident keeps the splat's depth. Default:
     DEFAULT_PRIOR_MIN_CONFIDENCE."""
+    spread_keep_views: int | None = None
+    """A pixel the --max-spread filter dropped keeps the splat's depth when at least this many neighbour
+    renders agree with it (the --consistency-tol / -px / -neighbours check; 0 = off): a thick but
+    consistent surface stays, a silhouette's blend of two depths goes. Default: DEFAULT_SPREAD_KEEP_VIEWS."""
     prior_maps: Path | None = None
     """Maps folder for --prior fill / agree / fill-agree (default: the run's --pipeline.datamanager.mvsa-dir, else DATA/mvsa)."""
     min_component: float = 0.002
@@ -256,8 +275,9 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
 
     Returns ``(views, priors, dropped, spread_depths, prior_mode)``: ``priors`` [H, W] per view (None
     where a view has no map) when the prior is used, else None; with a prior, ``dropped`` [H, W] bool
-    per view, the pixels the alpha and spread filters removed, and ``spread_depths`` [H, W] per view,
-    the rendered depth the spread filter removed (0 elsewhere; both empty lists without a prior);
+    per view, the pixels the alpha and spread filters removed (an empty list without a prior), and
+    ``spread_depths`` [H, W] per view, the rendered depth the spread filter removed (0 elsewhere; an
+    empty list without the spread filter);
     ``prior_mode`` what ``--prior`` resolved to. Counts what
     the filters removed into ``filters``.
     """
@@ -317,6 +337,7 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         filters["removed_by_spread"] = filters.get("removed_by_spread", 0) + int(spread_out.sum())
         if maps is not None:  # what the prior may fill: only kept when there is one
             dropped.append(low_alpha | spread_out | ~(depth > 0))
+        if max_spread > 0:  # what the spread filter took: a consistent surface gets it back, else a fallback
             spread_depths.append(np.where(spread_out, depth, 0.0).astype(np.float32))
         depth = np.where(low_alpha | spread_out, 0.0, depth).astype(np.float32)
         image = (rendered["rgb"].clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
@@ -415,6 +436,10 @@ def _consistency_views(config: MeshConfig) -> int:
     return RENDERED_CONSISTENCY_VIEWS if config.load_config is not None else MAPS_CONSISTENCY_VIEWS
 
 
+def _spread_keep_views(config: MeshConfig) -> int:
+    return DEFAULT_SPREAD_KEEP_VIEWS if config.spread_keep_views is None else config.spread_keep_views
+
+
 def _prior_min_confidence(config: MeshConfig) -> float:
     return DEFAULT_PRIOR_MIN_CONFIDENCE if config.prior_min_confidence is None else config.prior_min_confidence
 
@@ -435,6 +460,9 @@ def run(config: MeshConfig) -> Path:
         raise MeshError(f"--prior {config.prior} combines a trained model's rendered surface with its maps; it needs --load-config")
     if config.max_spread is not None and config.max_spread < 0:
         raise MeshError(f"--max-spread {config.max_spread}: must be >= 0 (0 = off; a relative depth spread, e.g. {DEFAULT_MAX_SPREAD})")
+    if not 0 <= _spread_keep_views(config) <= config.consistency_neighbours:
+        raise MeshError(f"--spread-keep-views {config.spread_keep_views}: must be in [0, --consistency-neighbours "
+                        f"{config.consistency_neighbours}] (0 = off)")
     if not 0.0 <= _prior_min_confidence(config) <= 1.0:
         raise MeshError(f"--prior-min-confidence {config.prior_min_confidence}: must be in [0, 1] (an MVSA confidence)")
     for name in ("voxel_size", "sdf_trunc", "max_depth"):
@@ -445,10 +473,11 @@ def run(config: MeshConfig) -> Path:
         raise MeshError(f"--prior-tol {config.prior_tol}: must be > 0 (a relative depth tolerance, e.g. 0.02)")
     info: dict = {"method": config.method, "units": "capture units", "frame": "capture world frame"}
     info["settings"] = _settings(config) | {"consistency_views": consistency.min_views,
-                                            "prior_min_confidence": _prior_min_confidence(config)}
+                                            "prior_min_confidence": _prior_min_confidence(config),
+                                            "spread_keep_views": _spread_keep_views(config)}
     filters: dict = {}
     metres_per_unit = config.metres_per_unit
-    priors = None
+    priors, spread_depths = None, []
     if config.from_depths is not None:
         from mvsa_splat.meshing.fusion import iter_precomputed_views
 
@@ -470,11 +499,17 @@ def run(config: MeshConfig) -> Path:
         info.update(source=f"trained model {config.load_config}", min_alpha=config.min_alpha)
         output = config.output or config.load_config.parent / f"mesh_{config.method}.ply"
 
+    if config.load_config is not None and spread_depths:
+        spread_check = replace(consistency, min_views=_spread_keep_views(config))
+        views, kept_masks, filters["spread_kept_by_consistency"] = keep_consistent_spread(views, spread_depths, spread_check)
+        if priors is not None:  # a kept pixel is the splat's surface again: nothing to fill there
+            dropped = [hole & ~kept for hole, kept in zip(dropped, kept_masks)]
     views, consistency_stats = filter_consistent(views, consistency)
     filters["removed_by_consistency"] = consistency_stats["removed_pixels"]
     paper_scale = metres_per_unit if config.defaults == "paper" else None
     if priors is not None:
-        views, filters["prior_pixels"] = _with_prior(views, priors, dropped, spread_depths, prior_mode,
+        fallbacks = spread_depths or [None] * len(views)  # without the spread filter nothing falls back
+        views, filters["prior_pixels"] = _with_prior(views, priors, dropped, fallbacks, prior_mode,
                                                      config.prior_tol, _prior_min_confidence(config))
     # after the prior's pixels: the defaults describe the surface that is fused
     params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, paper_scale)
