@@ -36,6 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from mvsa.camera import camera_rays, resize_intrinsics
+from mvsa.classical_consistency import seed_agreement
 from mvsa.classical_planes import fit_planes, plane_inverse_depth
 from mvsa.classical_select import candidate_table, colour_cost, depth_warp, select_depth
 from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
@@ -113,6 +114,14 @@ class ClassicalConfig:
     """Added to the cost of a neighbour's plane: a segment keeps its own plane unless another one is clearly better."""
     seed: int = 0
     """Seed of the RANSAC samples (the result is deterministic for a seed)."""
+    seed_min_agree: int = 1
+    """With the sources' own sweep depths (``predict(src_sweep_depths=...)``, the two-stage capture flow of
+    ``mvsa_splat precompute``), a confident pixel seeds the planes only where at least this many sources'
+    sweeps agree with its depth (mvsa.classical_consistency; 0 = no check). Without them: no check."""
+    seed_upsample: str = "bilinear"
+    """How the sweep's depth and score reach the completion grid ("bilinear" or "nearest")."""
+    seed_rel_tol: float = 0.03
+    """... agreement = the source's sweep depth within this fraction of the seed's depth in that source."""
 
 
 @dataclass
@@ -129,6 +138,8 @@ class CompletionInputs:
     sweep_score: torch.Tensor  # [h, w] aggregated NCC in [-1, 1]
     depth_range: tuple[float, float]
     fill_depth: torch.Tensor | None = None  # [h, w] the sweep candidate's depth (None: sweep_depth)
+    neighbour_depths: torch.Tensor | None = None  # [M, hs, ws] the sources' own sweep depths (None: no seed check)
+    neighbour_K: torch.Tensor | None = None  # [M, 3, 3] at (hs, ws)
 
 
 def _working_size(height: int, width: int, max_pixels: int) -> tuple[int, int]:
@@ -207,9 +218,9 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
         remaining[sub[accepted]] = False
         thetas.append(fit.theta)
         supports.append(support)
-    for _ in range(len(thetas), config.planes_per_segment):  # every round has its S slots
-        thetas.append(torch.zeros_like(thetas[0]))
-        supports.append(torch.zeros_like(supports[0]))
+    for _ in range(len(thetas), config.planes_per_segment):  # every round has its S slots (no seed: none)
+        thetas.append(torch.zeros(num_segments, 3, dtype=torch.float64, device=device))
+        supports.append(torch.zeros(num_segments, dtype=torch.long, device=device))
     # one plane: the whole segment takes it; several: each pixel the plane of its geodesically nearest inlier
     rounds = torch.stack(supports) > 0  # [R, S]
     several = rounds.sum(0) > 1
@@ -233,14 +244,19 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[st
     docstring).
 
     Returns ``depth`` [h, w] (float32), ``from_prior`` [h, w] bool, ``cost`` [h, w] (photometric cost of
-    the chosen depth), ``segments`` [h, w], ``planes`` [h, w] (plane id, -1 = the sweep's depth) and
-    ``theta`` [P, 3].
+    the chosen depth), ``segments`` [h, w], ``planes`` [h, w] (plane id, -1 = the sweep's depth),
+    ``theta`` [P, 3] and ``seeds`` [h, w] bool (the pixels that seeded the planes).
     """
     h, w = inputs.sweep_depth.shape
     rays = camera_rays(inputs.K.double(), h, w)  # [h, w, 3], z = 1
     segments = segment_image(inputs.image, config)
     band = near_edge(inputs.image, config)
     confident = (inputs.sweep_score >= config.confident_score) & band
+    if inputs.neighbour_depths is not None and config.seed_min_agree > 0:
+        # a seed the other views' own sweeps do not confirm is dropped (occluder depths beside edges)
+        agree = seed_agreement(inputs.sweep_depth, inputs.K, inputs.world_T_cam, inputs.neighbour_depths,
+                               inputs.neighbour_K, inputs.src_world_T_cam, config.seed_rel_tol, mask=confident)
+        confident &= agree >= config.seed_min_agree
     theta, support, propagated = planar_prior(rays, segments, inputs.sweep_depth, confident, config)
     lo, hi = inputs.depth_range
 
@@ -273,7 +289,7 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[st
     from_prior = planes >= 0
     return {
         "depth": depth.float(), "from_prior": from_prior, "cost": costs.gather(0, choice[None])[0].float().nan_to_num(config.cost_truncation),
-        "segments": segments, "planes": planes, "theta": theta,
+        "segments": segments, "planes": planes, "theta": theta, "seeds": confident,
     }
 
 
@@ -303,6 +319,14 @@ class Classical:
         self.fill_sweep = None if self.config.fill_sweep is None else PlaneSweep(self.config.fill_sweep)
 
     @torch.no_grad()
+    def sweep_views(self, ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, depth_range=None,
+                    num_refinements: int = 1, src_K=None) -> MVSAPrediction:
+        """The seeding sweep alone (arguments as ``predict``): stage 1 of the two-stage capture flow; its
+        ``outputs[-1]["depth_bhw"]`` is what other views pass as ``src_sweep_depths``."""
+        return self.sweep.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam,
+                                  depth_range=depth_range, num_refinements=num_refinements, src_K=src_K)
+
+    @torch.no_grad()
     def predict(
         self,
         ref_image: torch.Tensor,
@@ -313,18 +337,26 @@ class Classical:
         depth_range: tuple | None = None,
         num_refinements: int = 1,
         src_K: torch.Tensor | None = None,
+        src_sweep_depths: torch.Tensor | None = None,
+        sweep: MVSAPrediction | None = None,
     ) -> MVSAPrediction:
         """Depth of each reference image from its source views (arguments as ``PlaneSweep.predict``).
 
         Returns an MVSAPrediction with ``depth`` [B, H, W] on the input's device ([H, W] for
         unbatched inputs), ``sky = None``, the sweep's ``depth_ranges`` and ``outputs``: the sweep's
         passes followed by one entry with ``depth_bhw``, ``cost_bhw`` (photometric cost of the chosen
-        depth), ``from_prior_bhw`` (the depth comes from a plane) and ``segments_bhw`` on the
-        completion grid.
+        depth), ``from_prior_bhw`` (the depth comes from a plane), ``segments_bhw`` and ``seeds_bhw`` (the
+        pixels whose sweep depth seeded the planes) on the completion grid.
+
+        Two-stage use over a capture (``mvsa_splat precompute --model classical``): ``src_sweep_depths``
+        [B, M, hs, ws] (or [M, hs, ws] unbatched) are the sources' own seeding sweeps (``sweep_views``
+        of each source with its own sources; 0 = none, K = ``src_K`` resized to (hs, ws)): a seed must then
+        agree with ``seed_min_agree`` of them. ``sweep``: this call's own ``sweep_views`` result, if already
+        computed (it is not recomputed). Without them: one frame on its own, no seed check.
         """
         cfg = self.config
-        swept = self.sweep.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam,
-                                   depth_range=depth_range, num_refinements=num_refinements, src_K=src_K)
+        swept = sweep if sweep is not None else self.sweep_views(
+            ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, depth_range, num_refinements, src_K)
         refs, srcs, unbatched = images_channels_first(ref_image, src_images, PlaneSweepInputError)
         device = refs.device
         batch, num_src, _, H, W = srcs.shape
@@ -338,8 +370,9 @@ class Classical:
 
         h, w = _working_size(H, W, cfg.max_completion_pixels)
         last = swept.outputs[-1]
-        sweep_depth = torch.exp(_resize(torch.log(last["depth_bhw"]).unsqueeze(1).to(device), (h, w)))[:, 0]
-        sweep_score = _resize(last["score_bhw"].unsqueeze(1).float().to(device), (h, w))[:, 0]
+        mode = cfg.seed_upsample
+        sweep_depth = torch.exp(_resize(torch.log(last["depth_bhw"]).unsqueeze(1).to(device), (h, w), mode))[:, 0]
+        sweep_score = _resize(last["score_bhw"].unsqueeze(1).float().to(device), (h, w), mode)[:, 0]
         refs_c = _resize(refs, (h, w))
         srcs_c = _resize(srcs.flatten(0, 1), (h, w)).view(batch, num_src, 3, h, w)
         K_c, src_K_c = resize_intrinsics(K, (H, W), (h, w)), resize_intrinsics(src_K, (H, W), (h, w))
@@ -355,14 +388,24 @@ class Classical:
         full_sweep = full_sweep[None] if unbatched else full_sweep
         rays_full = camera_rays(K, H, W)  # [B, H, W, 3]
 
-        depth_out, grids = [], {"depth_bhw": [], "cost_bhw": [], "from_prior_bhw": [], "segments_bhw": []}
+        neighbours, neighbour_K = [None] * batch, [None] * batch
+        if src_sweep_depths is not None:
+            neighbours = torch.as_tensor(src_sweep_depths).to(device=device, dtype=torch.float32)
+            neighbours = neighbours[None] if neighbours.dim() == 3 else neighbours
+            if tuple(neighbours.shape[:2]) != (batch, num_src):
+                raise PlaneSweepInputError(f"src_sweep_depths must be [B, M, h, w] = [{batch}, {num_src}, h, w], "
+                                           f"got {list(neighbours.shape)}")
+            neighbour_K = resize_intrinsics(src_K, (H, W), tuple(neighbours.shape[-2:]))
+
+        depth_out, grids = [], {"depth_bhw": [], "cost_bhw": [], "from_prior_bhw": [], "segments_bhw": [], "seeds_bhw": []}
         for b in range(batch):
             lo, hi = (float(v.reshape(-1)[b if v.numel() > 1 else 0]) for v in swept.depth_ranges[0])
             inputs = CompletionInputs(refs_c[b], srcs_c[b], K_c[b], src_K_c[b], ref_pose[b], src_pose[b],
-                                      sweep_depth[b], sweep_score[b], (lo, hi), fill_depth[b])
+                                      sweep_depth[b], sweep_score[b], (lo, hi), fill_depth[b],
+                                      neighbours[b], neighbour_K[b])
             done = complete_depth(inputs, cfg)
             for key, name in (("depth", "depth_bhw"), ("cost", "cost_bhw"), ("from_prior", "from_prior_bhw"),
-                              ("segments", "segments_bhw")):
+                              ("segments", "segments_bhw"), ("seeds", "seeds_bhw")):
                 grids[name].append(done[key])
             if (h, w) == (H, W):
                 depth_out.append(done["depth"])

@@ -265,3 +265,87 @@ def test_fill_sweep_gives_the_depth_where_no_plane_is_chosen():
     assert not torch.allclose(filled[rest], swept[rest])  # ... which is not the seeding sweep's depth
     own_rest = ~own.outputs[-1]["from_prior_bhw"][0]
     torch.testing.assert_close(own.depth[own_rest], swept[own_rest])
+
+
+def _box_pair():
+    K, views = _views(_box_scene(), [[-1.2, -2.5, 1.6], [-0.5, -2.6, 1.7], [0.4, -2.5, 1.5], [1.1, -2.4, 1.7]],
+                      [0.2, 1.0, 0.6])
+    Kt = torch.from_numpy(K)
+    poses = torch.from_numpy(np.stack([v[2] for v in views]))
+    depths = torch.from_numpy(np.stack([v[1] for v in views])).double()
+    return K, views, Kt, poses, depths
+
+
+def test_seed_agreement_counts_the_sources_that_measured_the_same_point():
+    from mvsa.classical_consistency import seed_agreement
+
+    _, _, Kt, poses, depths = _box_pair()
+    truth = depths[0]
+    g = torch.Generator().manual_seed(4)
+    planted = (torch.rand(truth.shape, generator=g) < 0.2) & (truth > 0)
+    ref = torch.where(planted, truth * 1.3, truth)  # 20 % of the pixels carry a depth 30 % too far
+    agree = seed_agreement(ref, Kt, poses[0], depths[1:], Kt.expand(3, 3, 3), poses[1:], rel_tol=0.015)
+    right = (truth > 0) & ~planted
+    assert float((agree[planted] == 0).float().mean()) > 0.97  # no source measured a point there
+    assert float((agree[right] >= 2).float().mean()) > 0.8  # most true points are seen by >= 2 of 3 sources
+    # the sources' maps at half resolution (as the sweep grid): the same counts, up to the nearest pixel
+    half = torch.nn.functional.interpolate(depths[1:, None], scale_factor=0.5, mode="nearest")[:, 0]
+    from mvsa.camera import resize_intrinsics
+    agree_half = seed_agreement(ref, Kt, poses[0], half, resize_intrinsics(Kt, (H, W), (H // 2, W // 2)).expand(3, 3, 3),
+                                poses[1:], rel_tol=0.015)
+    assert float((agree_half[planted] == 0).float().mean()) > 0.97
+    assert float((agree_half[right] >= 1).float().mean()) > 0.8
+    # scale-free: x37 poses and depths give the same counts
+    poses37 = poses.clone()
+    poses37[:, :3, 3] *= 37.0
+    agree37 = seed_agreement(ref * 37.0, Kt, poses37[0], depths[1:] * 37.0, Kt.expand(3, 3, 3), poses37[1:], 0.015)
+    assert float((agree37 == agree).float().mean()) > 0.999
+    # only the masked pixels are checked
+    mask = torch.zeros_like(planted)
+    mask[: H // 2] = True
+    masked = seed_agreement(ref, Kt, poses[0], depths[1:], Kt.expand(3, 3, 3), poses[1:], 0.015, mask=mask)
+    assert torch.equal(masked[mask], agree[mask]) and not masked[~mask].any()
+
+
+def test_seeds_the_neighbours_sweeps_contradict_are_dropped():
+    """Planted wrong confident depths (30 % too far) that no source's own sweep confirms seed no plane."""
+    K, views, Kt, poses, depths = _box_pair()
+    config = ClassicalConfig()
+    truth = depths[0]
+    image = torch.from_numpy(views[0][0]).permute(2, 0, 1).float() / 255.0
+    depth, score, planted = _edge_sweep(image, truth, config, wrong_fraction=0.25, seed=3)
+    assert planted.sum() > 50
+    plain = complete_depth(_inputs(K, views, depth, score), config)
+    inputs = _inputs(K, views, depth, score)
+    inputs.neighbour_depths, inputs.neighbour_K = depths[1:].float(), Kt.expand(3, 3, 3)
+    checked = complete_depth(inputs, config)
+    assert float(plain["seeds"][planted].float().mean()) > 0.9  # the single-frame flow keeps them
+    assert float(checked["seeds"][planted].float().mean()) < 0.05  # the cross-view check drops them ...
+    good = plain["seeds"] & ~planted
+    assert float(checked["seeds"][good].float().mean()) > 0.6  # ... and keeps most right ones (1 % noise, edges)
+    valid = truth > 0
+    assert _tau(checked["depth"].double(), truth, valid & (score == 0)) > 0.9
+    assert _tau(checked["depth"].double(), truth, valid & planted) > 0.5
+    off = ClassicalConfig(seed_min_agree=0)  # 0 = no check, as without neighbours
+    assert torch.equal(complete_depth(inputs, off)["seeds"], plain["seeds"])
+
+
+def test_two_stage_predict_matches_its_parts():
+    """``predict(sweep=..., src_sweep_depths=...)`` reuses the given sweep (same depth as sweeping again) and
+    checks the seeds; with all-zero neighbour depths no seed survives, so no plane is chosen."""
+    eyes = [[-1.2, -2.5, 1.6], [-0.5, -2.6, 1.7], [0.4, -2.5, 1.5], [1.1, -2.4, 1.7], [-0.9, -2.2, 1.5]]
+    K, views = _views(_box_scene(), eyes, [0.2, 1.0, 0.6])
+    model = Classical(ClassicalConfig(sweep=PlaneSweepConfig(num_planes=48, max_working_pixels=W * H), fill_sweep=None))
+    ref, srcs = views[0][0], np.stack([v[0] for v in views[1:]])
+    poses = np.stack([v[2] for v in views])
+    swept = model.sweep_views(ref, srcs, K, poses[0], poses[1:])
+    truths = torch.from_numpy(np.stack([v[1] for v in views[1:]])).float()
+    again = model.predict(ref, srcs, K, poses[0], poses[1:], sweep=swept)
+    torch.testing.assert_close(again.depth, model.predict(ref, srcs, K, poses[0], poses[1:]).depth)
+    checked = model.predict(ref, srcs, K, poses[0], poses[1:], sweep=swept, src_sweep_depths=truths)
+    seeds, own = checked.outputs[-1]["seeds_bhw"][0], again.outputs[-1]["seeds_bhw"][0]
+    assert bool((seeds <= own).all()) and seeds.sum() < own.sum()
+    none = model.predict(ref, srcs, K, poses[0], poses[1:], sweep=swept, src_sweep_depths=torch.zeros_like(truths))
+    assert not none.outputs[-1]["seeds_bhw"].any() and not none.outputs[-1]["from_prior_bhw"].any()
+    with pytest.raises(Exception, match="src_sweep_depths"):
+        model.predict(ref, srcs, K, poses[0], poses[1:], src_sweep_depths=truths[:2])

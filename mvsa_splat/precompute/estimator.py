@@ -246,6 +246,8 @@ class Estimator:
                 [torch.stack([self._matching(s, img) for s, img in zip(srcs, imgs)])
                  for srcs, imgs in zip(sources, src_imgs)]).to(dev)  # [B, M, C, h/4, w/4]
             kwargs["precision"] = self.precision
+        if hasattr(self.model, "frame_kwargs"):  # a capture-level model (two-stage --model classical)
+            kwargs.update(self.model.frame_kwargs(refs, sources))
         pred = self.model.predict(
             torch.stack(ref_imgs).to(dev),  # [B, 3, h, w] uint8
             torch.stack(src_imgs).to(dev),  # [B, M, 3, h, w]

@@ -260,6 +260,13 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
             print(f"mvsa_splat precompute: precision auto -> {precision} ({why})")
         estimator = build_estimator(config.model, config.checkpoint, resolution_hw, device, precision,
                                     config.sky_threshold, cache, model, model_info)
+        if estimator.kind == "classical" and model is None:  # two-stage: seeds checked against the sources' sweeps
+            from mvsa_splat.precompute.classical_two_stage import TwoStageClassical
+
+            sourced = sorted({s for i in selected for s in sources[i]} - set(selected))
+            estimator.model = TwoStageClassical(estimator.model, capture, poses,
+                                                {**sources, **select_all(poses, sourced, config.num_sources)},
+                                                selected, resolution_hw, device)
         settings = _settings(config, estimator, resolution_hw, poses, frames, stems)
         digest = settings_hash(settings)
         with writer_lock(maps, rank):
@@ -355,6 +362,8 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
     }
     if estimator.kind == "planesweep":  # its matching grid (it matched on the model resolution before)
         settings["sweep_working_pixels"] = sweep_working_pixels(resolution_hw)
+    if estimator.kind == "classical" and hasattr(estimator.model, "frame_kwargs"):  # the cross-view seed check
+        settings["classical_seed_check"] = [estimator.model.config.seed_min_agree, estimator.model.config.seed_rel_tol]
     return settings
 
 
