@@ -232,7 +232,11 @@ class MVSA(nn.Module):
         cv_feats = self.cost_volume_net(cost_volume.to(self._compute_dtype(cost_volume)), mono_feats)
         # The DPT head runs in fp32 even under bf16 autocast: its logits set the depth through
         # exp(log dmin + log(dmax / dmin) * sigmoid(x)), and bf16 there alone made the median depth
-        # differ from fp32 by ~1 % (0.27 % with an fp32 head; parity weights, 128x160).
+        # differ from fp32 by ~1 % (0.27 % with an fp32 head; parity weights, 128x160). 640x480, the
+        # head alone on the same tokens: bf16 only in the reassemble convs 0.33 %, the fusion blocks
+        # 0.75 %, the output heads 0.35 %, all 0.87-0.93 % (2.2x faster with AMX); oneDNN bf16 math on fp32
+        # tensors 0.33-0.68 % and 1.1x. The cost volume above stays fp32 too: its MLP in bf16 math was
+        # no faster and moved the volume by 13x its own bf16 rounding (issue 14).
         with torch.autocast(device_type, enabled=False):
             head_dtype = self.depth_decoder.projects[0].weight.dtype  # fp32 (fp64 for a .double() model)
             cv_feats_fp32 = [(tokens.to(head_dtype), cls.to(head_dtype)) for tokens, cls in cv_feats]
