@@ -7,6 +7,9 @@ edges with planar priors, in the spirit of ACMP's planar priors from confident p
 
 1. **sweep**: :class:`mvsa.planesweep.PlaneSweep` (pose-heuristic range, cascade, mean NCC of the
    best 2 sources); its aggregated NCC says where its depth is *confident* (``confident_score``);
+   Over a capture (``predict(src_sweep_depths=...)``, what ``mvsa_splat precompute`` passes), a confident
+   depth is a seed only where a source's *own* sweep measured the same point (cross-view consistency,
+   :mod:`mvsa.classical_consistency`): beside occluders many edge depths are the occluder's;
 2. **segments**: the reference image is cut into 4-connected regions of near-constant colour
    (:mod:`mvsa.classical_segments`): on a weakly textured face, the face;
 3. **planar prior**: per segment, RANSAC + least-squares planes of the confident depths in inverse
@@ -117,11 +120,17 @@ class ClassicalConfig:
     seed_min_agree: int = 1
     """With the sources' own sweep depths (``predict(src_sweep_depths=...)``, the two-stage capture flow of
     ``mvsa_splat precompute``), a confident pixel seeds the planes only where at least this many sources'
-    sweeps agree with its depth (mvsa.classical_consistency; 0 = no check). Without them: no check."""
-    seed_upsample: str = "bilinear"
-    """How the sweep's depth and score reach the completion grid ("bilinear" or "nearest")."""
+    sweeps agree with its depth (mvsa.classical_consistency; 0 = no check). Without them: no check.
+    12 views 320x240, all frames, tau / abs-rel of the completed depth: room/none RANSAC seeds 0 and 1
+    53.6 / 22.5 % and 52.7 / 28.5 % without the check, 57.5 / 12.2 % and 55.5 / 12.4 % with 1 (seeds within 3 %
+    of the truth 48 -> 59 %); objects/none 42.2 -> 47.4 %; with 2: room 56.3, objects 40.3 % (too few seeds)."""
     seed_rel_tol: float = 0.03
-    """... agreement = the source's sweep depth within this fraction of the seed's depth in that source."""
+    """... agreement = the source's sweep depth within this fraction of the seed's depth in that source
+    (same rows, 1 source: 0.015 gave room 55.5 / objects 43.1 %, 0.02 54.5 / 46.8 %; the sweep's own depth steps
+    and 1 % noise need the slack)."""
+    seed_upsample: str = "bilinear"
+    """How the sweep's depth and score reach the completion grid ("bilinear" or "nearest": same rows with the
+    check, room 55.9 vs 57.5 %, objects 47.9 vs 47.4 %, i.e. within the noise of the plane fits)."""
 
 
 @dataclass
