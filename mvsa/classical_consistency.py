@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-from mvsa.camera import camera_rays
+from mvsa.geometry import reproject_depth, sample_image
 
 __all__ = ["seed_agreement"]
 
@@ -33,39 +33,26 @@ def seed_agreement(
 ) -> torch.Tensor:
     """Per reference pixel the number of sources that agree with its depth, ``[h, w]`` int32.
 
-    The pixel is lifted with its depth, moved into each source camera (depth ``z_s``) and projected; the
-    source agrees when the point is in front of it, inside its image, and the source's depth at the
-    nearest pixel is within ``rel_tol`` of ``z_s`` (relative, so any scale). Computed in float64.
+    The pixel is lifted with its depth, moved into each source camera (depth ``z_s``) and projected
+    (:func:`mvsa.geometry.reproject_depth`); the source agrees when the point is in front of it, inside
+    its image, and the source's depth at the nearest pixel is within ``rel_tol`` of ``z_s`` (relative,
+    so any scale). Computed in float64.
     """
     f64 = torch.float64
-    h, w = depth.shape
     device = depth.device
     valid = torch.isfinite(depth) & (depth > 0)
     if mask is not None:
         valid &= mask
-    index = valid.flatten().nonzero().squeeze(1)  # [N]
-    counts = torch.zeros(h * w, dtype=torch.int32, device=device)
-    if index.numel() == 0 or src_depths.shape[0] == 0:
-        return counts.view(h, w)
-    rays = camera_rays(K.to(device=device, dtype=f64), h, w).reshape(-1, 3)[index]  # [N, 3], z = 1
-    points = rays * depth.flatten()[index].to(f64)[:, None]  # reference camera frame
+    counts = torch.zeros(depth.shape, dtype=torch.int32, device=device)
+    if not bool(valid.any()) or src_depths.shape[0] == 0:
+        return counts
+    ref_depth = torch.where(valid, depth.to(f64), 0.0)[None]  # [1, h, w]
     ref_pose = world_T_cam.to(device=device, dtype=f64)
-    agree = torch.zeros(index.shape, dtype=torch.int32, device=device)
-    for src_depth, K_s, pose_s in zip(src_depths, src_K.to(device=device, dtype=f64),
+    for src_depth, K_s, pose_s in zip(src_depths.to(device=device, dtype=f64), src_K.to(device=device, dtype=f64),
                                       src_world_T_cam.to(device=device, dtype=f64)):
-        src_T_ref = torch.linalg.inv(pose_s) @ ref_pose  # [4, 4]
-        q = points @ src_T_ref[:3, :3].T + src_T_ref[:3, 3]  # [N, 3] in the source camera
-        z = q[:, 2]
-        front = z > 1e-9
-        uvw = q @ K_s.T
-        safe = torch.where(front, z, torch.ones_like(z))
-        u, v = uvw[:, 0] / safe, uvw[:, 1] / safe  # continuous pixel coordinates (centres at +0.5)
-        hs, ws = src_depth.shape
-        inside = front & (u >= 0) & (u < ws) & (v >= 0) & (v < hs)
-        col = u.floor().clamp(0, ws - 1).long()
-        row = v.floor().clamp(0, hs - 1).long()
-        measured = src_depth.to(f64)[row, col]
-        ok = inside & torch.isfinite(measured) & (measured > 0)
-        agree += ok & ((measured - z).abs() < rel_tol * z)
-    counts[index] = agree
-    return counts.view(h, w)
+        uv, z = reproject_depth(ref_depth, K.to(device=device, dtype=f64), ref_pose, K_s, pose_s)  # [1, h, w, 2], [1, h, w]
+        clean = torch.where(torch.isfinite(src_depth) & (src_depth > 0), src_depth, 0.0)
+        measured, inside = sample_image(clean[None], uv, mode="nearest")  # [1, h, w]
+        agree = valid & (z[0] > 0) & inside[0] & (measured[0] > 0) & ((measured[0] - z[0]).abs() < rel_tol * z[0])
+        counts += agree.to(torch.int32)
+    return counts
