@@ -167,6 +167,12 @@ def _resize(x: torch.Tensor, size: tuple[int, int], mode: str = "bilinear") -> t
     return F.interpolate(x, size=size, mode="bilinear", align_corners=False, antialias=True)
 
 
+def _resize_depth(depth: torch.Tensor, size: tuple[int, int], mode: str = "bilinear") -> torch.Tensor:
+    """[B, H, W] depth -> [B, h, w], resampled in log depth (a blend of two depths stays between them
+    multiplicatively, as the sweep's planes are spaced)."""
+    return torch.exp(_resize(torch.log(depth).unsqueeze(1), size, mode))[:, 0]
+
+
 def segment_image(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
     """[3, h, w] -> segment id per pixel [h, w] long, -1 for segments below the size limit."""
     right, down = neighbour_links(image, config.edge_threshold, config.edge_blur)
@@ -380,7 +386,7 @@ class Classical:
         h, w = _working_size(H, W, cfg.max_completion_pixels)
         last = swept.outputs[-1]
         mode = cfg.seed_upsample
-        sweep_depth = torch.exp(_resize(torch.log(last["depth_bhw"]).unsqueeze(1).to(device), (h, w), mode))[:, 0]
+        sweep_depth = _resize_depth(last["depth_bhw"].to(device), (h, w), mode)
         sweep_score = _resize(last["score_bhw"].unsqueeze(1).float().to(device), (h, w), mode)[:, 0]
         refs_c = _resize(refs, (h, w))
         srcs_c = _resize(srcs.flatten(0, 1), (h, w)).view(batch, num_src, 3, h, w)
@@ -389,7 +395,7 @@ class Classical:
         if self.fill_sweep is not None:
             filled = self.fill_sweep.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam,
                                              depth_range=depth_range, num_refinements=num_refinements, src_K=src_K)
-            fill_depth = torch.exp(_resize(torch.log(filled.outputs[-1]["depth_bhw"]).unsqueeze(1).to(device), (h, w)))[:, 0]
+            fill_depth = _resize_depth(filled.outputs[-1]["depth_bhw"].to(device), (h, w))
             swept_depth = filled.depth
         else:
             swept_depth = swept.depth
