@@ -144,11 +144,10 @@ def keep_consistent_spread(
     settings.check()
     if settings.min_views == 0 or len(views) < settings.min_views + 1:
         return list(views), [np.zeros(np.shape(s), bool) for s in spread_depths], 0
-    restored = [replace(v, depth=np.where(clean_depth(s) > 0, clean_depth(s), clean_depth(v.depth)).astype(np.float32))
-                for v, s in zip(views, spread_depths)]
+    spreads = [clean_depth(s) for s in spread_depths]
+    restored = [replace(v, depth=np.where(s > 0, s, clean_depth(v.depth)).astype(np.float32)) for v, s in zip(views, spreads)]
     out, masks, kept = [], [], 0
-    for view, spread, count in zip(views, spread_depths, support_counts(restored, settings)):
-        spread = clean_depth(spread)
+    for view, spread, count in zip(views, spreads, support_counts(restored, settings)):
         keep = (spread > 0) & (count >= settings.min_views)
         kept += int(keep.sum())
         masks.append(keep)

@@ -277,9 +277,8 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
     where a view has no map) when the prior is used, else None; with a prior, ``dropped`` [H, W] bool
     per view, the pixels the alpha and spread filters removed (an empty list without a prior), and
     ``spread_depths`` [H, W] per view, the rendered depth the spread filter removed (0 elsewhere; an
-    empty list without the spread filter);
-    ``prior_mode`` what ``--prior`` resolved to. Counts what
-    the filters removed into ``filters``.
+    empty list without the spread filter); ``prior_mode`` what ``--prior`` resolved to. Counts what the
+    filters removed into ``filters``.
     """
     import torch
     from rich.progress import track
@@ -499,7 +498,7 @@ def run(config: MeshConfig) -> Path:
         info.update(source=f"trained model {config.load_config}", min_alpha=config.min_alpha)
         output = config.output or config.load_config.parent / f"mesh_{config.method}.ply"
 
-    if config.load_config is not None and spread_depths:
+    if spread_depths:  # rendered views with the spread filter on
         spread_check = replace(consistency, min_views=_spread_keep_views(config))
         views, kept_masks, filters["spread_kept_by_consistency"] = keep_consistent_spread(views, spread_depths, spread_check)
         if priors is not None:  # a kept pixel is the splat's surface again: nothing to fill there
