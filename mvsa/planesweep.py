@@ -118,6 +118,9 @@ class PlaneSweep:
             raise PlaneSweepInputError(f"patch_size must be odd, got {self.config.patch_size}")
         if self.config.num_planes < 3:
             raise PlaneSweepInputError(f"num_planes must be >= 3, got {self.config.num_planes}")
+        if self.config.min_seen != 0 and not 1 <= self.config.min_seen < self.config.top_k:
+            raise PlaneSweepInputError(f"min_seen must be 0 (off) or in [1, top_k = {self.config.top_k}), "
+                                       f"got {self.config.min_seen}")
 
     # ------------------------------------------------------------------ input handling
 

@@ -169,3 +169,12 @@ def test_feature_cache_discard():
     cache.discard(("image", 0))
     cache.discard(("image", 7))  # absent: nothing happens
     assert ("image", 0) not in cache and cache.bytes == 40 and len(cache) == 1
+
+
+@pytest.mark.parametrize("top_k, min_seen", [(3, 3), (2, 2), (3, -1)])
+def test_min_seen_outside_its_range_is_refused(top_k, min_seen):
+    from mvsa.planesweep import PlaneSweepInputError
+
+    with pytest.raises(PlaneSweepInputError, match=rf"min_seen must be 0 \(off\) or in \[1, top_k = {top_k}\)"):
+        PlaneSweep(PlaneSweepConfig(top_k=top_k, min_seen=min_seen))
+    PlaneSweep(PlaneSweepConfig(top_k=top_k, min_seen=0))  # off is always allowed
