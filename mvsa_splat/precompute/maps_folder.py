@@ -22,6 +22,7 @@ import json
 import os
 import socket
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -325,7 +326,8 @@ class MapsFolder:
         if isinstance(header, str):
             raise MapFileError(f"{path}: {header}; {REWRITE}")
         try:
-            array = np.load(path, allow_pickle=False)
+            with _NPY_PARSE_LOCK:  # the header; the maps are small, so the read may share the lock
+                array = np.load(path, allow_pickle=False)
         except Exception as err:  # noqa: BLE001 - numpy's header parser raises many kinds on garbage
             raise MapFileError(f"{path}: not a readable .npy map ({err}); {REWRITE}") from None
         if not np.issubdtype(array.dtype, np.floating):
@@ -336,10 +338,17 @@ class MapsFolder:
         return array
 
 
+_NPY_PARSE_LOCK = threading.Lock()
+"""Held while numpy parses a map's .npy header (``ast.literal_eval``). nerfstudio's image cache loads the
+maps from a thread pool, and CPython 3.11's AST construction is not thread-safe: concurrent headers
+failed now and then with "SystemError: AST constructor recursion depth mismatch", which read as a
+corrupt map (seen once in tests/test_plugin.py)."""
+
+
 def npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype] | str:
     """(shape, dtype) from a .npy header, or what is wrong with the file (not .npy, truncated)."""
     try:
-        with open(path, "rb") as handle:
+        with open(path, "rb") as handle, _NPY_PARSE_LOCK:
             version = np.lib.format.read_magic(handle)
             read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             shape, _, dtype = read(handle)
