@@ -14,6 +14,7 @@ from mvsa_splat.meshing.consistency import (
     filter_consistent,
     keep_consistent_spread,
     prior_where_agreeing,
+    prior_wins_vote,
     prior_where_dropped,
     surface_fusion_params,
 )
@@ -122,6 +123,36 @@ def test_prior_replaces_the_splat_only_where_they_agree():
     assert used == 1
     with pytest.raises(ValueError, match="resize the prior"):
         prior_where_agreeing(splat, prior[:, :3], 0.02)
+
+
+def test_the_prior_wins_where_it_is_preferred():
+    splat = np.array([[2.0, 2.0, 2.0, 0.0]], np.float32)
+    prior = np.array([[2.5, 2.5, 2.02, 2.0]], np.float32)
+    prefer = np.array([[True, False, False, True]])
+    fused, used = prior_where_agreeing(splat, prior, 0.02, prefer)
+    # preferred and disagreeing: the prior; not preferred: the splat unless they agree; no splat depth: stays empty
+    np.testing.assert_allclose(fused, [[2.5, 2.0, 2.02, 0.0]])
+    assert used == 2
+    with pytest.raises(ValueError, match="prefer_prior"):
+        prior_where_agreeing(splat, prior, 0.02, prefer[:, :2])
+
+
+def test_the_vote_backs_whichever_depth_the_neighbour_maps_confirm():
+    truth = plane_views()
+    priors = [v.depth.copy() for v in truth]
+    splats = plane_views()
+    off = plant_floater(splats[0], radius=8.0)  # a floater stands in for any wrong splat surface
+    rng = np.random.default_rng(0)
+    noisy = rng.random(priors[1].shape) < 0.5
+    priors[1] = np.where(noisy, priors[1] * (1 + rng.choice([-0.05, 0.05], priors[1].shape)), priors[1]).astype(np.float32)
+    settings = ConsistencySettings(min_views=1, neighbours=4, relative_tolerance=0.01)
+    wins = prior_wins_vote(splats, priors, settings)
+    # the true map beats the splat's wrong patch; where both are right, nothing changes hands
+    assert wins[0][off].mean() > 0.95 and not wins[0][~off].any()
+    # a map with per-pixel noise never beats a splat on the true surface
+    assert not wins[1].any()
+    none = prior_wins_vote(splats, [None] * len(splats), settings)
+    assert not any(m.any() for m in none)
 
 
 def test_prior_fills_only_the_pixels_the_splat_filters_dropped():

@@ -101,6 +101,9 @@ def test_mesh_of_a_trained_model_has_the_seen_surface_area(trained_mesh):
     assert sidecar["filters"]["prior_pixels"] > sidecar["filters"]["removed_by_spread"]
     # spread pixels that neighbour renders confirm are given back, never more than were dropped
     assert sidecar["settings"]["spread_keep_views"] == 2
+    # the held-out cameras are rendered too: every view of the capture, once
+    assert sidecar["rendered_views"] == 12 and sidecar["held_out_views"] >= 1
+    assert sidecar["settings"]["prior_vote"] is True and 0 <= sidecar["filters"]["prior_won_vote"] <= sidecar["filters"]["prior_pixels"]
     assert 0 <= sidecar["filters"]["spread_kept_by_consistency"] <= sidecar["filters"]["removed_by_spread"]
     assert abs(area - seen_area) <= 0.2 * seen_area
 

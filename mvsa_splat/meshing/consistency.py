@@ -76,8 +76,12 @@ def _tensors(view: DepthView) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]
     return depth, K, pose
 
 
-def support_counts(views: Sequence[DepthView], settings: ConsistencySettings) -> list[np.ndarray]:
+def support_counts(
+    views: Sequence[DepthView], settings: ConsistencySettings, references: Sequence[DepthView] | None = None
+) -> list[np.ndarray]:
     """How many neighbour views agree with each pixel: one [H, W] int array per view (0 where invalid).
+    With ``references`` (one per view, same cameras), each pixel is checked against the neighbours'
+    reference depths instead of their own (the prior's maps judging a rendered depth).
 
     :func:`mvsa.geometry.geometric_consistency` takes views at different resolutions, but its round
     trip goes through the neighbour's nearest pixel, which in a coarser neighbour is up to 0.7 of
@@ -87,13 +91,16 @@ def support_counts(views: Sequence[DepthView], settings: ConsistencySettings) ->
     if len(views) < 2:
         raise ConsistencyError(f"the consistency filter needs at least 2 views, got {len(views)}; pass --consistency-views 0")
     neighbours_of = neighbour_views(np.stack([np.asarray(v.world_T_cam) for v in views]), settings.neighbours)
+    if references is not None and len(references) != len(views):
+        raise ConsistencyError(f"{len(references)} reference depth maps for {len(views)} views")
     tensors = [_tensors(v) for v in views]
+    judges = tensors if references is None else [_tensors(v) for v in references]
     counts = []
     with torch.no_grad():
         for i, (depth, K, pose) in enumerate(tensors):
             count = torch.zeros(depth.shape[1:], dtype=torch.int32)  # [H, W]
             for j in neighbours_of[i]:
-                depth_j, K_j, pose_j = tensors[j]
+                depth_j, K_j, pose_j = judges[j]
                 coarser = max(1.0, float(K[0, 0] / K_j[0, 0]), float(K[1, 1] / K_j[1, 1]))
                 agree, _, _ = geometric_consistency(
                     depth, K, pose, depth_j, K_j, pose_j, settings.relative_tolerance, settings.pixel_tolerance * coarser
@@ -159,15 +166,45 @@ def prior_where_agreeing(
     depth: np.ndarray,  # [H, W] the splat's surface depth, capture units, 0 = invalid
     prior: np.ndarray,  # [H, W] the prior's depth at the same pixels, capture units, 0 = invalid
     relative_tolerance: float,
+    prefer_prior: np.ndarray | None = None,  # [H, W] bool: pixels where the prior wins even if they disagree
 ) -> tuple[np.ndarray, int]:
     """The prior's depth where both are valid and agree within ``relative_tolerance`` of the splat's
-    depth, the splat's elsewhere (never revives a pixel the splat has no depth at); and how many
-    pixels took the prior's."""
+    depth, or where ``prefer_prior`` says so; the splat's elsewhere (never revives a pixel the splat
+    has no depth at); and how many pixels took the prior's."""
     depth, prior = clean_depth(depth), clean_depth(prior)
     if depth.shape != prior.shape:
         raise ValueError(f"prior depth {prior.shape} and rendered depth {depth.shape} differ in size; resize the prior first")
-    agree = (depth > 0) & (prior > 0) & (np.abs(prior - depth) <= relative_tolerance * depth)
-    return np.where(agree, prior, depth).astype(np.float32), int(agree.sum())
+    both = (depth > 0) & (prior > 0)
+    take = both & (np.abs(prior - depth) <= relative_tolerance * depth)
+    if prefer_prior is not None:
+        if prefer_prior.shape != prior.shape:
+            raise ValueError(f"prefer_prior {prefer_prior.shape} and prior depth {prior.shape} differ in size")
+        take |= both & prefer_prior
+    return np.where(take, prior, depth).astype(np.float32), int(take.sum())
+
+
+def prior_wins_vote(
+    views: Sequence[DepthView],  # the splat's filtered surface depth per view
+    priors: Sequence[np.ndarray | None],  # [H, W] the prior's depth per view at the same pixels, None = no map
+    settings: ConsistencySettings,
+) -> list[np.ndarray]:
+    """Where the splat's depth and the prior's disagree, which one the neighbours' maps back: one
+    [H, W] bool mask per view, True where the prior's depth agrees with more neighbour priors than the
+    splat's does (ties keep the splat).
+
+    The neighbours' maps are an independent judge for both: every render of a splat agrees with every
+    other, and a map with per-pixel noise agrees with its neighbours less often than a smooth surface
+    near the truth does, while a map whose confident surface the other views confirm beats a splat
+    that settled a few per cent away from it."""
+    settings.check()
+    shapes = [np.shape(clean_depth(v.depth)) for v in views]
+    prior_views = [replace(v, depth=clean_depth(p) if p is not None else np.zeros(shape, np.float32))
+                   for v, p, shape in zip(views, priors, shapes)]
+    if len(views) < 2:
+        return [np.zeros(shape, bool) for shape in shapes]
+    for_splat = support_counts(views, settings, references=prior_views)
+    for_prior = support_counts(prior_views, settings)
+    return [(p > s) & (clean_depth(v.depth) > 0) for v, s, p in zip(views, for_splat, for_prior)]
 
 
 def prior_where_dropped(

@@ -40,6 +40,7 @@ from mvsa_splat.meshing.consistency import (
     filter_consistent,
     keep_consistent_spread,
     prior_where_agreeing,
+    prior_wins_vote,
     prior_where_dropped,
     surface_fusion_params,
 )
@@ -100,6 +101,20 @@ the spread-dropped pixels keeping the splat's depth, 0.366 / 0.525 with them lef
 0.620). Raise it for captures with a far, weakly matched background."""
 
 
+DEFAULT_PRIOR_VOTE = True
+"""--prior-vote default. Where a kept splat pixel and the MVSA depth disagree (beyond --prior-tol), the splat
+is not always the better of the two: on the demo (classical maps) those pixels are 21 % of the fused ones and
+the splat's depth there is a median 3.0 % off the truth, the MVSA depth 3.4 % — but 1.0 % where its
+confidence is >= 0.4. Confidence alone does not decide it (taking MVSA depths of confidence >= 0.2: demo F@1 %
+0.718 -> 0.742, objects with oracle maps 0.868 -> 0.989, but outdoor with oracle maps 0.566 -> 0.452, where the
+maps carry per-pixel noise at confidence 1 and the splat has averaged it away); the neighbour maps' vote does.
+Measured (F@1 %, benchmarks/bench_geometry.py models trained with the normal terms from step 200, and the
+demo's model at c53b44f; off -> on): demo 0.718 -> 0.735 (the maps' fusion 0.732); objects 0.909 -> 0.913
+(plane sweep), 0.868 -> 0.960 (oracle); room 0.791 -> 0.791, 0.969 -> 0.971; outdoor 0.389 -> 0.379,
+0.566 -> 0.568. Voting at 2 % instead of --consistency-tol's 1 %: demo 0.733, objects 0.915 / 0.967, outdoor
+0.373 / 0.579."""
+
+
 DEFAULT_SPREAD_KEEP_VIEWS = 2
 """--spread-keep-views default: a pixel the spread filter dropped keeps the splat's depth when this many
 neighbour renders agree with it (the --consistency-tol / -px / -neighbours check). Measured with
@@ -143,6 +158,12 @@ class MeshConfig:
     98 % quantile of the surface depths that survive the filters)."""
     views: str = "every:1"
     """Which training views to use: ``every:K`` (every K-th view) or ``all``."""
+    eval_views: bool = True
+    """Also render the capture's held-out (evaluation) cameras, with the same --views stride: their poses
+    see what the training views may not, and the maps fusion (--from-depths) fuses every view too. With a
+    prior, their MVSA maps fill as the training views' do. Measured (F@1 %, without --prior-vote): the demo
+    0.716 -> 0.718; benchmarks/bench_geometry.py outdoor 0.382 -> 0.389 (plane sweep) and 0.549 -> 0.566
+    (oracle), room and objects within 0.003."""
     min_alpha: float = 0.5
     """Rendered pixels whose accumulated opacity is below this carry no depth."""
     max_spread: float | None = None
@@ -174,6 +195,10 @@ class MeshConfig:
     """--prior fill takes the MVSA depth only where its confidence is at least this; a pixel dropped
     for its spread where the MVSA depth is less confident keeps the splat's depth. Default:
     DEFAULT_PRIOR_MIN_CONFIDENCE."""
+    prior_vote: bool = DEFAULT_PRIOR_VOTE
+    """--prior agree / fill-agree: where the splat's surface and the MVSA depth disagree, the MVSA depth
+    wins when more neighbour views' MVSA maps agree with it than with the splat (the --consistency-tol /
+    -px / -neighbours check). Measured: see DEFAULT_PRIOR_VOTE."""
     spread_keep_views: int | None = None
     """A pixel the --max-spread filter dropped keeps the splat's depth when at least this many neighbour
     renders agree with it (the --consistency-tol / -px / -neighbours check; 0 = off): a thick but
@@ -295,7 +320,15 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         checkpoint=str(checkpoint), step=int(step), dataparser_transform=transform.tolist(), dataparser_scale=scale,
         undone="poses mapped back with the inverse dataparser transform, depths divided by the dataparser scale",
     )
-    cameras = outputs.cameras
+    cameras, names = outputs.cameras, list(outputs.image_filenames)
+    sources = [(cameras, names)]
+    eval_dataset = getattr(datamanager, "eval_dataset", None) if config.eval_views else None
+    if eval_dataset is not None:  # eval-mode "all" repeats the training views: those are skipped
+        trained = {Path(name).stem for name in names}
+        held_out = [i for i, name in enumerate(eval_dataset.image_filenames) if Path(name).stem not in trained]
+        if held_out:
+            sources.append((eval_dataset.cameras[torch.tensor(held_out)],
+                            [eval_dataset.image_filenames[i] for i in held_out]))
     maps = None
     run_maps = getattr(datamanager, "maps", None)
     trained_on_maps = run_maps is not None and bool(getattr(pipeline.model.config, "regularise", False))
@@ -319,8 +352,11 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
     model = pipeline.model
     device = next(model.parameters()).device
     views, priors, dropped, spread_depths, notes, fused_keys = [], [], [], [], set(), set()
-    for index in track(range(0, len(cameras), every), description="rendering views"):
-        camera = cameras[index : index + 1].to(device)
+    selected = [(source, index, name) for source, source_names in sources
+                for index, name in list(enumerate(source_names))[::every]]
+    info.update(rendered_views=len(selected), held_out_views=sum(1 for s in selected if s[0] is not cameras))
+    for source, index, name in track(selected, description="rendering views"):
+        camera = source[index : index + 1].to(device)
         with torch.no_grad():
             rendered = model.get_outputs_for_camera(camera)
         depth_ns, key = _fused_depth(rendered, config.depth, config_path, notes)
@@ -342,7 +378,7 @@ def _rendered_views(config_path: Path, every: int, config: MeshConfig, info: dic
         image = (rendered["rgb"].clamp(0, 1).cpu().numpy() * 255).round().astype(np.uint8)
         K = camera.get_intrinsics_matrices()[0].cpu().numpy().astype(np.float64)  # +0.5 pixel centres
         world_T_cam = capture_from_ns(camera.camera_to_worlds[0].cpu().numpy(), transform, scale)
-        stem = Path(outputs.image_filenames[index]).stem
+        stem = Path(name).stem
         views.append(DepthView(depth, K, world_T_cam, image, stem))
         if maps is not None:
             priors.append(_prior_depth(maps, stem, depth.shape))
@@ -370,20 +406,23 @@ def _cut_confidence(views: list[DepthView], min_confidence: float) -> tuple[list
 
 
 def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray], spread_depths: list[np.ndarray],
-                mode: str, tolerance: float, min_confidence: float = 0.0) -> tuple[list[DepthView], int]:
+                mode: str, tolerance: float, min_confidence: float = 0.0,
+                prefer: list[np.ndarray] | None = None) -> tuple[list[DepthView], int]:
     """--prior fill / agree / fill-agree: each view's depth with the prior's where the splat's render
-    was dropped (fill) and/or where the two agree (agree); how many pixels took it. A prior below
+    was dropped (fill) and/or where the two agree or ``prefer`` ([H, W] bool per view, the vote) says the
+    prior wins (agree); how many pixels took it. A prior below
     ``min_confidence`` fills nothing; a pixel dropped for its spread then keeps the splat's depth. Filled views carry a
     confidence (the prior's where it filled, 1 on the splat's pixels), so that the fusion defaults
     are measured on the confident surface, as for --from-depths."""
     out, used = [], 0
-    for view, prior, hole, spread_depth in zip(views, priors, dropped, spread_depths):
+    prefer = prefer if prefer is not None else [None] * len(views)
+    for view, prior, hole, spread_depth, wins in zip(views, priors, dropped, spread_depths, prefer):
         if prior is None:
             out.append(view)
             continue
         prior_depth, prior_confidence = prior
         if mode == "fill-agree":  # the splat's kept pixels take the prior's depth where the two agree
-            agreed_depth, agreed = prior_where_agreeing(view.depth, prior_depth, tolerance)
+            agreed_depth, agreed = prior_where_agreeing(view.depth, prior_depth, tolerance, wins)
             view = replace(view, depth=agreed_depth)
             used += agreed
         if mode in FILL_MODES:
@@ -395,7 +434,7 @@ def _with_prior(views: list[DepthView], priors: list, dropped: list[np.ndarray],
                 confidence = np.where(hole & (prior_depth > 0), prior_confidence, 1.0).astype(np.float32)
             out.append(replace(view, depth=depth, confidence=confidence))
         else:
-            depth, count = prior_where_agreeing(view.depth, prior_depth, tolerance)
+            depth, count = prior_where_agreeing(view.depth, prior_depth, tolerance, wins)
             out.append(replace(view, depth=depth))
         used += count
     return out, used
@@ -507,9 +546,13 @@ def run(config: MeshConfig) -> Path:
     filters["removed_by_consistency"] = consistency_stats["removed_pixels"]
     paper_scale = metres_per_unit if config.defaults == "paper" else None
     if priors is not None:
+        prefer = None
+        if config.prior_vote and prior_mode in ("agree", "fill-agree"):
+            prefer = prior_wins_vote(views, [p[0] if p is not None else None for p in priors], replace(consistency, min_views=1))
+            filters["prior_won_vote"] = int(sum(int(m.sum()) for m in prefer))
         fallbacks = spread_depths or [None] * len(views)  # without the spread filter nothing falls back
         views, filters["prior_pixels"] = _with_prior(views, priors, dropped, fallbacks, prior_mode,
-                                                     config.prior_tol, _prior_min_confidence(config))
+                                                     config.prior_tol, _prior_min_confidence(config), prefer)
     # after the prior's pixels: the defaults describe the surface that is fused
     params, surface = surface_fusion_params(views, config.voxel_size, config.sdf_trunc, config.max_depth, paper_scale)
     filters["fused_pixels"] = sum(int((clean_depth(v.depth) > 0).sum()) for v in views)
