@@ -166,8 +166,22 @@ class PlaneSweep:
         src_KR_t: tuple[torch.Tensor, torch.Tensor],  # [B, M, 3, 3], [B, M, 3], float64
         planes: torch.Tensor,  # [B, D]
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Aggregated NCC of every plane, one plane at a time: the buffers are a few [M, h, w] arrays
-        reused for every plane (a chunk of planes at once cost GBs of fresh pages per chunk)."""
+        """Winner-take-all (depth, score) [B, h, w] of ``_scores``."""
+        return self._winner_take_all(self._scores(ref_grey, src_grey, K_w, src_KR_t, planes), planes)
+
+    def _scores(
+        self,
+        ref_grey: torch.Tensor,  # [B, 1, h, w]
+        src_grey: torch.Tensor,  # [B, M, 1, h, w]
+        K_w: torch.Tensor,  # [B, 3, 3] reference intrinsics on the working grid, float64
+        src_KR_t: tuple[torch.Tensor, torch.Tensor],  # [B, M, 3, 3], [B, M, 3], float64
+        planes: torch.Tensor,  # [B, D]
+        normals: torch.Tensor | None = None,  # [B, 3] unit plane normals in the reference camera frame
+    ) -> torch.Tensor:
+        """Aggregated NCC [B, D, h, w] of every plane, one plane at a time: the buffers are a few [M, h, w] arrays
+        reused for every plane (a chunk of planes at once cost GBs of fresh pages per chunk). ``planes``: the
+        fronto-parallel planes' depths, or with ``normals`` the planes ``normal . X = planes[d]`` (see
+        ``_plane_warps``)."""
         cfg = self.config
         batch, num_src = src_grey.shape[:2]
         height, width = ref_grey.shape[-2:]
@@ -189,16 +203,17 @@ class PlaneSweep:
         if kernel is not None:
             for b in range(batch):
                 cols, rows, _, _ = _plane_warps(K_w[b], src_KR_t[0][b], src_KR_t[1][b], planes[b], height, width,
-                                                grid_units=False)
+                                                grid_units=False, normal=None if normals is None else normals[b])
                 kernel(src_grey[b, :, 0].contiguous().numpy(), ref_grey[b, 0].contiguous().numpy(),
                        mean_r[b].double().numpy(), var_r[b].double().numpy(), inv_count.double().numpy(),
                        cols.numpy(), rows.numpy(), top_k, size, cfg.variance_eps, _numba_threads(), scores[b].numpy(),
                        cfg.min_seen)
-            return self._winner_take_all(scores, planes)
+            return scores
         buffers = _SweepBuffers(num_src, height, width, top_k)
         for b in range(batch):
             cols, rows, in_front, inside = _plane_warps(
-                K_w[b], src_KR_t[0][b], src_KR_t[1][b], planes[b], height, width)
+                K_w[b], src_KR_t[0][b], src_KR_t[1][b], planes[b], height, width,
+                normal=None if normals is None else normals[b])
             src = src_grey[b].contiguous()  # [M, 1, h, w]
             ref = ref_grey[b, 0]  # [h, w]
             for d in range(num_planes):
@@ -206,7 +221,7 @@ class PlaneSweep:
                     src, ref, mean_r[b], var_r[b], inv_count, cols[d], rows[d], bool(in_front[d]),
                     bool(inside[d]), buffers)  # [M, h, w]
                 _mean_top_k(ncc, top_k, scores[b, d], buffers, cfg.min_seen)
-        return self._winner_take_all(scores, planes)
+        return scores
 
     def _plane_ncc(self, src, ref, mean_r, var_r, inv_count, cols, rows, in_front: bool, inside: bool,
                    buf: "_SweepBuffers") -> torch.Tensor:
@@ -396,6 +411,7 @@ def _plane_warps(
     height: int,
     width: int,
     grid_units: bool = True,
+    normal: torch.Tensor | None = None,  # [3] unit normal in the reference camera frame (None: fronto-parallel)
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The plane-induced mapping p_src ~ K_src (d R ray + t) of every plane and source, split into a
     column part [D, M, 3, w] and a row part [D, M, 3, h] (float32) whose sum at (row, column) is the
@@ -406,6 +422,10 @@ def _plane_warps(
     (z > 1e-6, checked at the image corners: z is affine in (u, v)) and, if so, whether every pixel
     certainly lands inside every source (the warp maps the image rectangle onto the quadrilateral
     of its corners' images), with margins that cover float32 rounding of the per-pixel values.
+
+    With ``normal`` n, plane d is ``{X : n . X = planes[d]}`` (reference camera frame): the point of ray r is
+    X = planes[d] r / (n . r) and p ~ planes[d] K_src R r + (n . r) K_src t, still affine in the pixel; pixels
+    whose ray misses the plane (n . r <= 0) are not masked here (the caller's job).
     """
     f64 = torch.float64
     H = KR.to(f64) @ torch.linalg.inv(K_w.to(f64))  # [M, 3, 3]: p = d H [u, v, 1] + Kt
@@ -414,7 +434,13 @@ def _plane_warps(
     u = torch.arange(width, dtype=f64) + 0.5  # pixel centres
     v = torch.arange(height, dtype=f64) + 0.5
     cols = d * H[None, :, :, 0:1] * u * scale  # [D, M, 3, w]
-    rows = (d * (H[None, :, :, 1:2] * v + H[None, :, :, 2:3]) + Kt.to(f64)[None, :, :, None]) * scale  # [D, M, 3, h]
+    if normal is None:
+        rows = (d * (H[None, :, :, 1:2] * v + H[None, :, :, 2:3]) + Kt.to(f64)[None, :, :, None]) * scale  # [D, M, 3, h]
+    else:  # n . r = m . [u, v, 1] with m = n^T K^-1: the translation term scales with it
+        m = normal.to(f64) @ torch.linalg.inv(K_w.to(f64))  # [3]
+        kt = Kt.to(f64)[None, :, :, None]  # [1, M, 3, 1]
+        cols = cols + kt * (m[0] * u) * scale
+        rows = (d * (H[None, :, :, 1:2] * v + H[None, :, :, 2:3]) + kt * (m[1] * v + m[2])) * scale
 
     corners = cols[..., [0, -1, 0, -1]] + rows[..., [0, 0, -1, -1]]  # [D, M, 3, 4]
     magnitude = cols.abs().amax(-1) + rows.abs().amax(-1)  # [D, M, 3]: bounds the rounding of a sum
