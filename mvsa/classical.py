@@ -6,7 +6,8 @@ texture (edges of painted walls, CAD-like objects); this estimator fills the fac
 edges with planar priors, in the spirit of ACMP's planar priors from confident points:
 
 1. **sweep**: :class:`mvsa.planesweep.PlaneSweep` (pose-heuristic range, cascade, mean NCC of the
-   best 2 sources); its aggregated NCC says where its depth is *confident* (``confident_score``);
+   best 2 sources) and a sweep of planes parallel to the ground (:mod:`mvsa.classical_ground`), each
+   pixel keeping the better match; its aggregated NCC says where its depth is *confident* (``confident_score``);
    Over a capture (``predict(src_sweep_depths=...)``, what ``mvsa_splat precompute`` passes), a confident
    depth is a seed only where a source's *own* sweep measured the same point (cross-view consistency,
    :mod:`mvsa.classical_consistency`): beside occluders many edge depths are the occluder's;
@@ -40,6 +41,7 @@ import torch.nn.functional as F
 
 from mvsa.camera import camera_rays, resize_intrinsics
 from mvsa.classical_consistency import seed_agreement
+from mvsa.classical_ground import ground_normal, ground_sweep
 from mvsa.classical_planes import fit_planes, plane_inverse_depth
 from mvsa.classical_select import candidate_table, colour_cost, depth_warp, select_depth
 from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
@@ -61,6 +63,17 @@ class ClassicalConfig:
     with 3 the third is an unseen source (-1) and the true depth cannot reach ``confident_score``, so the
     winner is a depth where some other edge matches. Room/none 16 views 320x240, all 16 frames (tau of the
     completed depth): 50.1 % with 3, 62.0 % with 2; objects/none 43.9 vs 42.8 % (noise of the plane fits)."""
+    ground_sweep: bool = True
+    """Also sweep planes parallel to the ground (mvsa.classical_ground; down from the cameras' x axes) and let
+    each pixel of the seeding sweep keep whichever of the two matched better: a road or floor seen at a grazing
+    angle only matches with the plane's own slant. 16 views 320x240, tau of the completed depth, mean of RANSAC
+    seeds 0/1/2 without -> with: room none 60.4 -> 63.3, low 68.1 -> 67.8, full 75.4 -> 75.3; objects none
+    41.7 -> 46.4, low 58.1 -> 58.3; seed 0: objects full 75.6 -> 75.7, outdoor none / low / full 18.1 / 19.7 /
+    35.7 -> 18.7 / 19.8 / 39.4 (outdoor's road within 3 %, full texture: 6-12 m 7.9 -> 23.4 %); +0.3-0.4 s/frame."""
+    ground_margin: float = 0.0
+    """The ground sweep's score must beat the fronto sweep's by this much (0.1: outdoor none / low / full, seed 0,
+    17.4 / 19.8 / 36.2 % vs 18.3 / 20.3 / 38.9 % with 0; taking it only where the fronto score is below
+    ``confident_score``: 3 seeds 16.7 / 21.4 / 37.8 vs 17.7 / 20.9 / 38.8 %)."""
     fill_sweep: PlaneSweepConfig | None = field(default_factory=PlaneSweepConfig)
     """A second sweep (default: ``--model planesweep``'s, best 3 sources) whose depth is the sweep's candidate in
     the selection and the fallback where no plane is chosen (None: the seeding sweep's own depth). The best-2
@@ -337,9 +350,28 @@ class Classical:
     def sweep_views(self, ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, depth_range=None,
                     num_refinements: int = 1, src_K=None) -> MVSAPrediction:
         """The seeding sweep alone (arguments as ``predict``): stage 1 of the two-stage capture flow; its
-        ``outputs[-1]["depth_bhw"]`` is what other views pass as ``src_sweep_depths``."""
-        return self.sweep.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam,
-                                  depth_range=depth_range, num_refinements=num_refinements, src_K=src_K)
+        ``outputs[-1]["depth_bhw"]`` is what other views pass as ``src_sweep_depths``. With ``ground_sweep``
+        that last entry holds, per pixel, the better-scoring of the fronto and the ground sweep (and
+        ``ground_bhw``: the ground sweep won)."""
+        swept = self.sweep.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam,
+                                   depth_range=depth_range, num_refinements=num_refinements, src_K=src_K)
+        if not self.config.ground_sweep:
+            return swept
+        refs, srcs, K_b, src_K_b, ref_pose, src_pose, _, _ = PlaneSweep._batch_inputs(
+            ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K)
+        refs, srcs = (t.cpu().float() / 255.0 if t.dtype == torch.uint8 else t.cpu().float() for t in (refs, srcs))
+        K_b, src_K_b, ref_pose, src_pose = (t.cpu() for t in (K_b, src_K_b, ref_pose, src_pose))
+        # the capture's down direction from these views' own cameras (reference and sources)
+        down = ground_normal(torch.cat([ref_pose[:, None], src_pose], 1).flatten(0, 1))
+        depth, score = ground_sweep(self.sweep, refs, srcs, K_b, src_K_b, ref_pose, src_pose, down,
+                                    swept.depth_ranges[0], num_refinements)
+        last = dict(swept.outputs[-1])
+        wins = score > last["score_bhw"] + self.config.ground_margin
+        last["depth_bhw"] = torch.where(wins, depth, last["depth_bhw"])
+        last["score_bhw"] = torch.where(wins, score, last["score_bhw"])
+        last["ground_bhw"] = wins
+        return MVSAPrediction(depth=swept.depth, sky=None, depth_ranges=swept.depth_ranges,
+                              outputs=list(swept.outputs[:-1]) + [last])
 
     @torch.no_grad()
     def predict(
