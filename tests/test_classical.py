@@ -213,6 +213,8 @@ def test_precompute_model_classical_writes_maps(tmp_path):
     assert summary.depth_computed == 4 and summary.confidence_computed == 4
     index = folder.read_index()
     assert index["model"]["kind"] == "classical" and index["model"]["checkpoint"] is None
+    # maps made without the ground sweep or the seed check differ: their settings keep them from being reused
+    assert index["settings"]["classical_ground_sweep"] == [True, 0.0] and "classical_seed_check" in index["settings"]
     depth = folder.load_depth("frame_00001")
     assert depth.shape == (48, 64) and (depth > 0).mean() > 0.9
     confidence = folder.load_confidence("frame_00001", depth.shape)

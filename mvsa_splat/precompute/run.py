@@ -364,6 +364,8 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         settings["sweep_working_pixels"] = sweep_working_pixels(resolution_hw)
     if estimator.kind == "classical" and hasattr(estimator.model, "frame_kwargs"):  # the cross-view seed check
         settings["classical_seed_check"] = [estimator.model.config.seed_min_agree, estimator.model.config.seed_rel_tol]
+    if estimator.kind == "classical" and getattr(estimator.model.config, "ground_sweep", False):  # maps before it differ
+        settings["classical_ground_sweep"] = [True, estimator.model.config.ground_margin]
     return settings
 
 
