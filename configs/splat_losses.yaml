@@ -21,7 +21,7 @@ depth_normal:
   weight: 0.1
   start: 0
   ramp: 100
-  temperature: 0.2
+  temperature: 0.1
 
 flatten:
   weight: 1.0
