@@ -46,7 +46,7 @@ from mvsa.classical_planes import fit_planes, plane_inverse_depth
 from mvsa.classical_select import candidate_table, colour_cost, depth_warp, select_depth
 from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
 from mvsa.inputs import images_channels_first
-from mvsa.planesweep import PlaneSweep, PlaneSweepConfig, PlaneSweepInputError
+from mvsa.planesweep import PlaneSweep, PlaneSweepConfig, PlaneSweepInputError, _as_float_images
 from mvsa.prediction import MVSAPrediction
 
 __all__ = ["ClassicalConfig", "Classical", "complete_depth", "CompletionInputs"]
@@ -359,7 +359,7 @@ class Classical:
             return swept
         refs, srcs, K_b, src_K_b, ref_pose, src_pose, _, _ = PlaneSweep._batch_inputs(
             ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, src_K)
-        refs, srcs = (t.cpu().float() / 255.0 if t.dtype == torch.uint8 else t.cpu().float() for t in (refs, srcs))
+        refs, srcs = _as_float_images(refs.cpu(), "ref_image"), _as_float_images(srcs.cpu(), "src_images")
         K_b, src_K_b, ref_pose, src_pose = (t.cpu() for t in (K_b, src_K_b, ref_pose, src_pose))
         # the capture's down direction from these views' own cameras (reference and sources)
         down = ground_normal(torch.cat([ref_pose[:, None], src_pose], 1).flatten(0, 1))

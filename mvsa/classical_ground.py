@@ -23,9 +23,9 @@ from __future__ import annotations
 
 import torch
 
-from mvsa.camera import camera_rays, resize_intrinsics
+from mvsa.camera import camera_rays
 from mvsa.depth_range import depth_planes, refine_depth_range
-from mvsa.planesweep import PlaneSweep, _grey, _resize, _working_size
+from mvsa.planesweep import PlaneSweep, working_inputs
 
 __all__ = ["ground_normal", "ground_sweep"]
 
@@ -64,16 +64,11 @@ def ground_sweep(sweep: PlaneSweep, ref_image: torch.Tensor, src_images: torch.T
     """
     f64 = torch.float64
     cfg = sweep.config
-    batch, num_src, _, H, W = src_images.shape
-    h, w = _working_size(H, W, cfg.max_working_pixels)
-    ref_grey = _resize(_grey(ref_image.float()), (h, w))  # [B, 1, h, w]
-    src_grey = _resize(_grey(src_images.float()).flatten(0, 1), (h, w)).view(batch, num_src, 1, h, w)
-    K_w = resize_intrinsics(K.double(), (H, W), (h, w))  # [B, 3, 3]
-    src_K_w = resize_intrinsics(src_K.double(), (H, W), (h, w))  # [B, M, 3, 3]
+    batch = src_images.shape[0]
     ref_pose, src_pose = ref_pose.to(f64), src_pose.to(f64)
-    src_T_ref = torch.linalg.inv(src_pose) @ ref_pose.unsqueeze(1)  # [B, M, 4, 4]
-    KR = src_K_w @ src_T_ref[..., :3, :3]
-    Kt = (src_K_w @ src_T_ref[..., :3, 3:]).squeeze(-1)
+    ref_grey, src_grey, K_w, src_KR_t = working_inputs(ref_image.float(), src_images.float(), K.to(f64), src_K.to(f64),
+                                                       ref_pose, src_pose, cfg.max_working_pixels)
+    h, w = ref_grey.shape[-2:]
 
     normals = torch.einsum("bij,i->bj", ref_pose[:, :3, :3], down.to(f64))  # [B, 3] down in each camera frame
     rays = camera_rays(K_w, h, w)  # [B, h, w, 3], z = 1
@@ -92,7 +87,7 @@ def ground_sweep(sweep: PlaneSweep, ref_image: torch.Tensor, src_images: torch.T
                                .nanmedian(1).values, min_c.flatten()).view(-1, 1, 1)
             min_c, max_c = refine_depth_range(torch.where(good, height_map, fill).unsqueeze(1).double(), min_c, max_c)
         planes = depth_planes(min_c, max_c, cfg.num_planes)  # [B, D] heights
-        scores = sweep._scores(ref_grey, src_grey, K_w, (KR, Kt), planes, normals=normals)  # [B, D, h, w]
+        scores = sweep._scores(ref_grey, src_grey, K_w, src_KR_t, planes, normals=normals)  # [B, D, h, w]
         height_map, score = PlaneSweep._winner_take_all(scores, planes)  # the sub-plane refined height
         del scores
         height_map = height_map.double()

@@ -158,17 +158,6 @@ class PlaneSweep:
 
     # ------------------------------------------------------------------ one pass
 
-    def _sweep(
-        self,
-        ref_grey: torch.Tensor,  # [B, 1, h, w]
-        src_grey: torch.Tensor,  # [B, M, 1, h, w]
-        K_w: torch.Tensor,  # [B, 3, 3] reference intrinsics on the working grid, float64
-        src_KR_t: tuple[torch.Tensor, torch.Tensor],  # [B, M, 3, 3], [B, M, 3], float64
-        planes: torch.Tensor,  # [B, D]
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Winner-take-all (depth, score) [B, h, w] of ``_scores``."""
-        return self._winner_take_all(self._scores(ref_grey, src_grey, K_w, src_KR_t, planes), planes)
-
     def _scores(
         self,
         ref_grey: torch.Tensor,  # [B, 1, h, w]
@@ -355,16 +344,9 @@ class PlaneSweep:
                 f"max={max_d.flatten().tolist()} (do the sources have distinct camera centres?)"
             )
 
-        # the working grid
-        h, w = _working_size(H, W, cfg.max_working_pixels)
-        ref_grey = _resize(_grey(ref_image), (h, w))  # [B, 1, h, w]
-        src_grey = _resize(_grey(src_images).flatten(0, 1), (h, w)).view(batch, num_src, 1, h, w)
-        K_w = resize_intrinsics(K, (H, W), (h, w))  # [B, 3, 3]
-        src_K_w = resize_intrinsics(src_K, (H, W), (h, w))  # [B, M, 3, 3]
-
-        src_T_ref = torch.linalg.inv(src_pose) @ ref_pose.unsqueeze(1)  # [B, M, 4, 4]
-        KR = src_K_w @ src_T_ref[..., :3, :3]
-        Kt = (src_K_w @ src_T_ref[..., :3, 3:]).squeeze(-1)
+        ref_grey, src_grey, K_w, src_KR_t = working_inputs(ref_image, src_images, K, src_K, ref_pose, src_pose,
+                                                           cfg.max_working_pixels)
+        h, w = ref_grey.shape[-2:]
 
         depth_ranges: list[tuple[torch.Tensor, torch.Tensor]] = []
         outputs: list[dict[str, torch.Tensor]] = []
@@ -373,7 +355,7 @@ class PlaneSweep:
             if pass_index > 0:
                 min_d, max_d = refine_depth_range(depth_w.unsqueeze(1).double(), min_d, max_d)
             planes = depth_planes(min_d, max_d, cfg.num_planes)  # [B, D]
-            depth_w, score = self._sweep(ref_grey, src_grey, K_w.double(), (KR, Kt), planes)
+            depth_w, score = self._winner_take_all(self._scores(ref_grey, src_grey, K_w, src_KR_t, planes), planes)
             depth_ranges.append((min_d.reshape(-1).float(), max_d.reshape(-1).float()))
             outputs.append(
                 {"depth_bhw": depth_w, "score_bhw": score, "depth_planes_bd": planes.float()}
@@ -388,6 +370,29 @@ class PlaneSweep:
         if unbatched:  # as MVSA.predict: unbatched inputs give a [H, W] depth map
             depth = depth[0]
         return MVSAPrediction(depth=depth, sky=None, depth_ranges=depth_ranges, outputs=outputs)
+
+
+def working_inputs(
+    ref_image: torch.Tensor,  # [B, 3, H, W] float in [0, 1]
+    src_images: torch.Tensor,  # [B, M, 3, H, W]
+    K: torch.Tensor,  # [B, 3, 3] at (H, W), float64
+    src_K: torch.Tensor,  # [B, M, 3, 3] at (H, W), float64
+    ref_pose: torch.Tensor,  # [B, 4, 4] world_T_cam, float64
+    src_pose: torch.Tensor,  # [B, M, 4, 4]
+    max_pixels: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    """A sweep's working grid: grey reference [B, 1, h, w] and sources [B, M, 1, h, w], the reference K
+    [B, 3, 3] at (h, w) and the sources' (K_src R [B, M, 3, 3], K_src t [B, M, 3]) of source_T_ref at (h, w)."""
+    batch, num_src, _, H, W = src_images.shape
+    h, w = _working_size(H, W, max_pixels)
+    ref_grey = _resize(_grey(ref_image), (h, w))
+    src_grey = _resize(_grey(src_images).flatten(0, 1), (h, w)).view(batch, num_src, 1, h, w)
+    K_w = resize_intrinsics(K, (H, W), (h, w))
+    src_K_w = resize_intrinsics(src_K, (H, W), (h, w))
+    src_T_ref = torch.linalg.inv(src_pose) @ ref_pose.unsqueeze(1)  # [B, M, 4, 4]
+    KR = src_K_w @ src_T_ref[..., :3, :3]
+    Kt = (src_K_w @ src_T_ref[..., :3, 3:]).squeeze(-1)
+    return ref_grey, src_grey, K_w, (KR, Kt)
 
 
 class _SweepBuffers:

@@ -89,7 +89,8 @@ def test_sweep_scores_match_the_plain_formula(backend, min_seen):
     ref, src, K, KR, Kt, planes = _scene()
     cfg = PlaneSweepConfig(num_planes=planes.numel(), backend=backend, min_seen=min_seen)
     sweep = PlaneSweep(cfg)
-    depth, score = sweep._sweep(ref[None].float(), src[None].float(), K[None], (KR[None], Kt[None]), planes[None])
+    scores = sweep._scores(ref[None].float(), src[None].float(), K[None], (KR[None], Kt[None]), planes[None])
+    depth, score = PlaneSweep._winner_take_all(scores, planes[None])
     # the scores behind the winner-take-all, recomputed from its output: the best plane's score
     reference = _reference_scores(ref, src, K, KR, Kt, planes, cfg)  # [D, h, w]
     np.testing.assert_allclose(score[0].numpy(), reference.max(0).values.numpy(), atol=2e-4)
