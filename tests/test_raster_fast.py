@@ -120,3 +120,60 @@ def test_camera_gradients_fall_back_to_autograd_projection():
     colours, alphas, _ = fast.rasterization(*params, view, K, W, H)
     (grad,) = torch.autograd.grad(colours.sum() + alphas.sum(), view)
     assert grad.abs().max() > 1e-3
+
+
+class _Interrupt(Exception):
+    """What nerfstudio's viewer raises from its trace hook to drop a render (its IOChangeException)."""
+
+
+def test_a_render_interrupted_at_any_line_leaves_the_kernels_usable():
+    """The viewer renders under ``sys.settrace`` and raises on a line event when the camera or the
+    output type changes. Interrupted at each line in turn (the with statements' exits included),
+    a render must give the next render the kernels (no lock left held) and the same image."""
+    import sys
+    import threading
+
+    params = _scene(13, n=60, dtype=torch.float32)
+    view, K = _camera(torch.float32)
+    with torch.no_grad():
+        reference = fast.rasterization(*params, view, K, W, H)[0]
+
+    def render_interrupted_at(line_event: int) -> bool:
+        """True when the render was interrupted (it has more line events than ``line_event``)."""
+        count = [0]
+
+        def hook(frame, event, arg):
+            if event == "line":
+                count[0] += 1
+                if count[0] == line_event:
+                    raise _Interrupt
+            return hook
+
+        grad_enabled = torch.is_grad_enabled()  # an interrupt inside no_grad's exit leaves it off
+        sys.settrace(hook)
+        try:
+            with torch.no_grad():
+                fast.rasterization(*params, view, K, W, H)
+            return False
+        except _Interrupt:
+            return True
+        finally:
+            sys.settrace(None)
+            torch.set_grad_enabled(grad_enabled)
+
+    def next_render_in_a_thread() -> torch.Tensor:
+        result = {}
+        worker = threading.Thread(target=lambda: result.update(image=fast.rasterization(*params, view, K, W, H)[0]),
+                                  daemon=True)
+        worker.start()
+        worker.join(timeout=60)
+        assert not worker.is_alive(), "the render after an interrupted one waits forever for the kernels"
+        return result["image"]
+
+    line_event = 1
+    while render_interrupted_at(line_event):
+        assert not fast._KERNEL_LOCK.locked(), f"interrupted at line event {line_event}, the kernel lock stays held"
+        line_event += 1
+    assert line_event > 50, line_event  # the hook did see the render's lines
+    with torch.no_grad():
+        torch.testing.assert_close(next_render_in_a_thread(), reference, rtol=0, atol=0)

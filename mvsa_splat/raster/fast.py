@@ -13,12 +13,14 @@ once per process).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import logging
 import math
+import sys
 import threading
 from dataclasses import dataclass
-from typing import Dict, Optional, Tuple
+from typing import Dict, Iterator, Optional, Tuple
 
 import numpy as np
 import torch
@@ -31,6 +33,23 @@ _LOG = logging.getLogger(__name__)
 # numba's default (workqueue) threading layer must not be entered by two threads at once (a
 # viewer thread can render while training does); kernels run one at a time.
 _KERNEL_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _exclusive_kernels() -> Iterator[None]:
+    """Hold _KERNEL_LOCK with this thread's trace hook off, around every kernel call. nerfstudio's
+    viewer renders under a ``sys.settrace`` hook that raises to interrupt a render when the camera
+    or the output type changes. Raised on the line event CPython emits for a ``with`` statement's
+    exit (before ``__exit__`` runs) it would leave the lock held, every later render waiting on it
+    forever; raised inside the Python code numba's dispatcher calls back (``_numba_unpickle``) it
+    becomes a SystemError that ends the viewer's render thread."""
+    trace = sys.gettrace()
+    sys.settrace(None)
+    try:
+        with _KERNEL_LOCK:
+            yield
+    finally:
+        sys.settrace(trace)
 
 
 @dataclass
@@ -68,8 +87,9 @@ def _bin(s: tiles.Splats, n_cameras: int, width: int, height: int, tile_size: in
 
     tw, th = math.ceil(width / tile_size), math.ceil(height / tile_size)
     order = torch.argsort(s.depths.detach(), stable=True)  # ties: splat order, as tiles._intersections
-    offsets, ids = fused.bin_tiles(_numpy(order), _numpy(s.tile_lo), _numpy(s.tile_hi), _numpy(s.camera_ids),
-                                   tw * th, tw, n_cameras * tw * th)
+    arrays = [_numpy(x) for x in (order, s.tile_lo, s.tile_hi, s.camera_ids)]
+    with _exclusive_kernels():
+        offsets, ids = fused.bin_tiles(*arrays, tw * th, tw, n_cameras * tw * th)
     return _Bins(offsets, ids, n_cameras, width, height, tile_size, tw, tw * th)
 
 
@@ -85,7 +105,7 @@ class _FusedComposite(torch.autograd.Function):
         colour = np.zeros((C, H, W, D))
         trans = np.ones((C, H, W))  # float64: the backward divides it back
         last = np.zeros((C, H, W), np.int32)
-        with _KERNEL_LOCK:
+        with _exclusive_kernels():
             _set_threads()
             params = fused.splat_params(_f64(means2d), _f64(conics), _f64(opacities))  # [M, 9]
             fused.composite_forward(bins.offsets, bins.ids, params, feats, W, H, bins.tile_size, bins.tile_width,
@@ -103,7 +123,7 @@ class _FusedComposite(torch.autograd.Function):
         bins, arrays = ctx.bins, ctx.arrays
         M, D = arrays[1].shape
         with_abs = ctx.abs_sink is not None
-        with _KERNEL_LOCK:
+        with _exclusive_kernels():
             _set_threads()
             grads = np.zeros((numba.get_num_threads(), M, fused.N_GRAD + D + 2 * with_abs))
             fused.composite_backward(
@@ -129,7 +149,7 @@ class _FusedProjection(torch.autograd.Function):
         cams = [_f64(x) for x in (viewmats, Ks)]
         means2d, conics = np.empty((C, N, 2)), np.empty((C, N, 3))
         depths, comps, radii = np.empty((C, N)), np.empty((C, N)), np.empty((C, N), np.int32)
-        with _KERNEL_LOCK:
+        with _exclusive_kernels():
             _set_threads()
             fused_project.project_forward(*arrays, *cams, width, height, eps2d, near, far, radius_clip,
                                           means2d, depths, conics, comps, radii)
@@ -146,7 +166,7 @@ class _FusedProjection(torch.autograd.Function):
 
         N = ctx.arrays[0].shape[0]
         grads = [np.zeros((N, k)) for k in (3, 4, 3)]  # float64
-        with _KERNEL_LOCK:
+        with _exclusive_kernels():
             _set_threads()
             fused_project.project_backward(*ctx.arrays, *ctx.cams, *ctx.size, ctx.eps2d, _numpy(ctx.radii),
                                            _f64(v_means2d), _f64(v_depths), _f64(v_conics), _f64(v_comps), *grads)
