@@ -175,5 +175,6 @@ def test_a_render_interrupted_at_any_line_leaves_the_kernels_usable():
         assert not fast._KERNEL_LOCK.locked(), f"interrupted at line event {line_event}, the kernel lock stays held"
         line_event += 1
     assert line_event > 50, line_event  # the hook did see the render's lines
+    # exact: the same kernels on the same inputs in this process, each pixel composited by one thread
     with torch.no_grad():
         torch.testing.assert_close(next_render_in_a_thread(), reference, rtol=0, atol=0)

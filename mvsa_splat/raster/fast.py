@@ -37,16 +37,18 @@ _KERNEL_LOCK = threading.Lock()
 
 @contextlib.contextmanager
 def _exclusive_kernels() -> Iterator[None]:
-    """Hold _KERNEL_LOCK with this thread's trace hook off, around every kernel call. nerfstudio's
-    viewer renders under a ``sys.settrace`` hook that raises to interrupt a render when the camera
-    or the output type changes. Raised on the line event CPython emits for a ``with`` statement's
-    exit (before ``__exit__`` runs) it would leave the lock held, every later render waiting on it
-    forever; raised inside the Python code numba's dispatcher calls back (``_numba_unpickle``) it
-    becomes a SystemError that ends the viewer's render thread."""
+    """Around every kernel call: hold _KERNEL_LOCK, set numba's threads to torch's, and keep this
+    thread's trace hook off. nerfstudio's viewer renders under a ``sys.settrace`` hook that raises
+    to interrupt a render when the camera or the output type changes. Raised on the line event
+    CPython emits for a ``with`` statement's exit (before ``__exit__`` runs) it would leave the lock
+    held, every later render waiting on it forever; raised inside the Python code numba's
+    dispatcher calls back (``_numba_unpickle``) it becomes a SystemError that ends the viewer's
+    render thread."""
     trace = sys.gettrace()
     sys.settrace(None)
     try:
         with _KERNEL_LOCK:
+            _set_threads()
             yield
     finally:
         sys.settrace(trace)
@@ -106,7 +108,6 @@ class _FusedComposite(torch.autograd.Function):
         trans = np.ones((C, H, W))  # float64: the backward divides it back
         last = np.zeros((C, H, W), np.int32)
         with _exclusive_kernels():
-            _set_threads()
             params = fused.splat_params(_f64(means2d), _f64(conics), _f64(opacities))  # [M, 9]
             fused.composite_forward(bins.offsets, bins.ids, params, feats, W, H, bins.tile_size, bins.tile_width,
                                     bins.n_tiles_cam, colour, trans, last)
@@ -124,7 +125,6 @@ class _FusedComposite(torch.autograd.Function):
         M, D = arrays[1].shape
         with_abs = ctx.abs_sink is not None
         with _exclusive_kernels():
-            _set_threads()
             grads = np.zeros((numba.get_num_threads(), M, fused.N_GRAD + D + 2 * with_abs))
             fused.composite_backward(
                 bins.offsets, bins.ids, *arrays, bins.width, bins.height, bins.tile_size, bins.tile_width,
@@ -150,7 +150,6 @@ class _FusedProjection(torch.autograd.Function):
         means2d, conics = np.empty((C, N, 2)), np.empty((C, N, 3))
         depths, comps, radii = np.empty((C, N)), np.empty((C, N)), np.empty((C, N), np.int32)
         with _exclusive_kernels():
-            _set_threads()
             fused_project.project_forward(*arrays, *cams, width, height, eps2d, near, far, radius_clip,
                                           means2d, depths, conics, comps, radii)
         radii = torch.from_numpy(radii)
@@ -167,7 +166,6 @@ class _FusedProjection(torch.autograd.Function):
         N = ctx.arrays[0].shape[0]
         grads = [np.zeros((N, k)) for k in (3, 4, 3)]  # float64
         with _exclusive_kernels():
-            _set_threads()
             fused_project.project_backward(*ctx.arrays, *ctx.cams, *ctx.size, ctx.eps2d, _numpy(ctx.radii),
                                            _f64(v_means2d), _f64(v_depths), _f64(v_conics), _f64(v_comps), *grads)
         return (*(torch.from_numpy(g).to(ctx.dtype) for g in grads), None, None, None, None, None, None, None, None)
