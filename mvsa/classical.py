@@ -18,8 +18,9 @@ edges with planar priors, in the spirit of ACMP's planar priors from confident p
    plane of the geodesically nearest inlier of its segment). A planted wrong confident point is an
    outlier of its face's plane and does not spread;
 4. **re-scoring** (:mod:`mvsa.classical_select`): each pixel chooses among its segment's planes,
-   its neighbours' planes (all of them, each neighbour's first plane first) and the sweep's depth by a multi-view photometric cost aggregated over the
-   whole segment and over a window; ties (uniform faces) go to the planes, clearly better matches
+   its neighbours' planes (all of them, each neighbour's first plane first) and the sweep's depth by a multi-view
+   photometric cost aggregated over the segment's edge band (per source, then the best half of the sources)
+   and over a window; ties (uniform faces) go to the planes, clearly better matches
    (textured, non-planar detail) to the sweep.
 
 Confidence is not decided here: ``mvsa_splat precompute`` computes it from the multi-view geometric
@@ -43,7 +44,7 @@ from mvsa.camera import camera_rays, resize_intrinsics
 from mvsa.classical_consistency import seed_agreement
 from mvsa.classical_ground import ground_normal, ground_sweep
 from mvsa.classical_planes import fit_planes, plane_inverse_depth
-from mvsa.classical_select import candidate_table, colour_cost, depth_warp, select_depth
+from mvsa.classical_select import candidate_table, colour_cost, depth_warp, segment_costs, select_depth, source_costs
 from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
 from mvsa.inputs import images_channels_first
 from mvsa.planesweep import PlaneSweep, PlaneSweepConfig, PlaneSweepInputError, _as_float_images
@@ -89,6 +90,14 @@ class ClassicalConfig:
     """Neighbouring pixels whose colour (any channel, in [0, 1]) differs by this much are in different segments."""
     edge_blur: float = 1.0
     """Gaussian sigma (completion pixels) applied before comparing colours (faint texture, noise)."""
+    edge_span_threshold: float = 0.04
+    """... or whose unblurred colours differ by this much across the pair's span (the pixel before and the one
+    after; 0 = off). The blur spreads a step between two faces of similar colour (room/none: a brown wall and a
+    brown sofa 0.043 apart) over several pixels whose neighbour steps each stay below ``edge_threshold``, so the
+    faces merged into one segment that no plane fits; the span sees the whole step. 16 views 320x240, all frames,
+    tau of the completed depth (with ``segment_sources`` 0.5) off -> 0.03 -> 0.04: room none / low / full 64.3 /
+    69.0 / 76.1 -> 68.4 / 71.0 / 76.3 -> 68.7 / 71.4 / 76.5; objects 45.7 / 58.3 / 76.3 -> 43.6 / 58.5 / 75.7 ->
+    45.1 / 58.0 / 76.0; outdoor 15.6 / 19.1 / 39.4 -> 17.3 / 22.8 / 38.2 -> 15.3 / 22.6 / 39.3 %."""
     seed_band: int = 2
     """Only confident pixels within this many completion pixels of an image edge seed the planes: further
     inside a weak face the sweep's window only sees the edge and copies its depth (foreground fattening).
@@ -122,6 +131,14 @@ class ClassicalConfig:
     """Photometric cost: max-channel colour difference to a source, truncated here (in [0, 1] units)."""
     cost_top_k: int = 2
     """... averaged over the sources with the lowest cost (occluded sources are ignored)."""
+    segment_sources: float = 0.5
+    """The segment term of the selection: per source the mean cost over the segment's band, then the mean of this
+    fraction of the sources (the best ones; mvsa.classical_select.segment_costs); 1 = the band mean of the per-pixel
+    best-``cost_top_k`` cost instead, which almost any plane of a uniform face passes: room/none frame 8, the table
+    top's right plane 0.0004 and a wrong one 0.0000 that way, 0.012 vs 0.026 per source. 16 views 320x240, all
+    frames, tau of the completed depth 1 -> 0.5: room none / low / full 63.6 / 68.8 / 76.1 -> 64.3 / 69.0 / 76.1,
+    objects 44.9 / 58.5 / 76.3 -> 45.7 / 58.3 / 76.3, outdoor 16.6 / 19.2 / 39.4 -> 15.6 / 19.1 / 39.4 %; on
+    frames 0/4/8/12 of room/none 64.5 -> 68.6 % (0.3 and 0.7: within 1 point of 0.5 with the span test)."""
     cost_window: int = 3
     """Window (completion pixels, odd) of the local part of the cost; the segment mean is the other part."""
     sweep_penalty: float = 0.004
@@ -188,7 +205,7 @@ def _resize_depth(depth: torch.Tensor, size: tuple[int, int], mode: str = "bilin
 
 def segment_image(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
     """[3, h, w] -> segment id per pixel [h, w] long, -1 for segments below the size limit."""
-    right, down = neighbour_links(image, config.edge_threshold, config.edge_blur)
+    right, down = neighbour_links(image, config.edge_threshold, config.edge_blur, config.edge_span_threshold)
     components = connected_components(right, down)
     min_pixels = max(4, int(config.min_segment_fraction * image.shape[-1] * image.shape[-2]))
     segments, _ = relabel_small(components, min_pixels)
@@ -302,16 +319,21 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[st
     warp = depth_warp(inputs.K, inputs.src_K, inputs.world_T_cam, inputs.src_world_T_cam, h, w,
                       float(sweep[sweep > 0].median()) if bool((sweep > 0).any()) else 1.0)
     depths = [plane_depth(planes) for planes in slots] + [sweep]
-    costs = torch.stack([
-        colour_cost(inputs.image, inputs.src_images, warp, depth, config.cost_truncation, config.cost_top_k)
-        for depth in depths
-    ])  # [K, h, w]
+    per_source = torch.stack([source_costs(inputs.image, inputs.src_images, warp, depth, config.cost_truncation)
+                              for depth in depths])  # [K, M, h, w]
+    costs = torch.stack([colour_cost(inputs.image, inputs.src_images, warp, depth, config.cost_truncation,
+                                     config.cost_top_k, per_source=cost) for depth, cost in zip(depths, per_source)])  # [K, h, w]
     num_segments = max(int(segments.max()) + 1, 1)
     foreign = torch.stack([(planes >= 0) & (planes % num_segments != segments) for planes in slots]
                           + [torch.zeros_like(segments, dtype=torch.bool)])
     cost_band = band if config.cost_band == config.seed_band else near_edge(inputs.image, config, config.cost_band)
+    segment_cost = None
+    if config.segment_sources < 1.0:
+        segment_cost = segment_costs(per_source, segments, cost_band, config.cost_truncation, config.segment_sources)
+    del per_source
     choice = select_depth(costs + config.neighbour_penalty * foreign, segments, cost_band, config.cost_window,
-                          len(depths) - 1, config.sweep_penalty, config.cost_truncation)
+                          len(depths) - 1, config.sweep_penalty, config.cost_truncation, segment_cost,
+                          config.neighbour_penalty * foreign.to(costs.dtype))
     depth = torch.stack(depths).gather(0, choice[None])[0]
     planes = torch.stack(slots + [torch.full_like(propagated, -1)]).gather(0, choice[None])[0]
     from_prior = planes >= 0

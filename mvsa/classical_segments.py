@@ -30,15 +30,25 @@ def _blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
     return F.conv2d(padded, kernel.view(1, 1, -1, 1).expand(channels, 1, -1, 1), groups=channels)[0]
 
 
-def neighbour_links(image: torch.Tensor, threshold: float, sigma: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+def neighbour_links(image: torch.Tensor, threshold: float, sigma: float = 0.0,
+                    span_threshold: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Which 4-neighbours belong together: (right [H, W-1], down [H-1, W]) bool.
 
     ``image`` [C, H, W] float in [0, 1]; two neighbours are linked when every channel of the
-    (optionally blurred) image differs by less than ``threshold``.
+    (optionally blurred) image differs by less than ``threshold`` and, with ``span_threshold`` > 0, the
+    unblurred image differs by less than that across the pair's span (the pixel before the first and the one
+    after the second): an antialiased or blurred step between two faces splits into small steps that a
+    neighbour test links one by one, while the span still sees the whole step.
     """
-    image = _blur(image, sigma)
-    right = (image[:, :, 1:] - image[:, :, :-1]).abs().amax(0) < threshold  # [H, W-1]
-    down = (image[:, 1:, :] - image[:, :-1, :]).abs().amax(0) < threshold  # [H-1, W]
+    blurred = _blur(image, sigma)
+    right = (blurred[:, :, 1:] - blurred[:, :, :-1]).abs().amax(0) < threshold  # [H, W-1]
+    down = (blurred[:, 1:, :] - blurred[:, :-1, :]).abs().amax(0) < threshold  # [H-1, W]
+    if span_threshold > 0 and min(image.shape[-2:]) >= 2:
+        padded = F.pad(image[None], (1, 1, 1, 1), mode="replicate")[0]  # [C, H+2, W+2]
+        inner = padded[:, 1:-1]
+        right &= (inner[:, :, 3:] - inner[:, :, :-3]).abs().amax(0) < span_threshold
+        inner = padded[:, :, 1:-1]
+        down &= (inner[:, 3:] - inner[:, :-3]).abs().amax(0) < span_threshold
     return right, down
 
 

@@ -9,7 +9,10 @@ aggregated two ways (segment-based stereo, after Klaus et al. 2006):
 
 - over the segment's **boundary band** (pixels near an image edge): a wrong plane moves the face's
   outline off the face in the other views, so its colours stop matching there, while inside a
-  uniform face every depth matches (the interior would only add noise);
+  uniform face every depth matches (the interior would only add noise). This part is taken per source
+  first (``segment_costs``: the band mean in each source, then the mean of the best half of the sources):
+  per pixel, almost any plane finds two sources where a uniform face stays on itself, while a wrong plane
+  moves the outline in most sources at once;
 - over a **window** around the pixel, which separates hypotheses near edges and in texture.
 
 The pixel takes the plane slot with the lowest sum, unless the sweep's own pixel cost beats that plane's
@@ -25,7 +28,7 @@ import torch.nn.functional as F
 from mvsa.camera import camera_rays
 from mvsa.geometry import sample_image
 
-__all__ = ["candidate_table", "colour_cost", "depth_warp", "select_depth"]
+__all__ = ["candidate_table", "colour_cost", "depth_warp", "segment_costs", "select_depth", "source_costs"]
 
 
 def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int, max_neighbours: int,
@@ -87,12 +90,11 @@ def depth_warp(K: torch.Tensor, src_K: torch.Tensor, world_T_cam: torch.Tensor, 
     return A.float(), b.float(), unit
 
 
-def colour_cost(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch.Tensor, torch.Tensor, float],
-                depth: torch.Tensor, truncation: float, top_k: int) -> torch.Tensor:
-    """[h, w] photometric cost of a depth map: per source the max-channel |colour difference| truncated at
-    ``truncation``, mean of the ``top_k`` lowest among the sources that see the point; NaN where none sees
-    it, inf where the depth is invalid. ``warp`` from :func:`depth_warp`."""
-    num_src = src_images.shape[0]
+def source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch.Tensor, torch.Tensor, float],
+                 depth: torch.Tensor, truncation: float) -> torch.Tensor:
+    """[M, h, w] photometric cost of a depth map per source: the max-channel |colour difference| truncated at
+    ``truncation``; NaN where that source does not see the point, inf where the depth is invalid. ``warp`` from
+    :func:`depth_warp`."""
     valid = depth > 0
     A, b, unit = warp
     safe = (torch.where(valid, depth, torch.full_like(depth, unit)).double() / unit).float()
@@ -101,10 +103,21 @@ def colour_cost(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch
     uv = p[..., :2] / torch.where(z > 1e-9, z, torch.ones_like(z))[..., None]
     warped, inside = sample_image(src_images, uv)  # [M, 3, h, w], [M, h, w]
     diff = (warped - image[None]).abs().amax(1).clamp_max(truncation)  # [M, h, w]
+    diff = torch.where(inside & (z > 0), diff, torch.full_like(diff, float("nan")))
+    return torch.where(valid[None], diff, torch.full_like(diff, float("inf")))
+
+
+def colour_cost(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch.Tensor, torch.Tensor, float],
+                depth: torch.Tensor, truncation: float, top_k: int, per_source: torch.Tensor | None = None
+                ) -> torch.Tensor:
+    """[h, w] photometric cost of a depth map: the mean of the ``top_k`` lowest :func:`source_costs` among the
+    sources that see the point (occluded sources are left out); NaN where none sees it, inf where the depth is
+    invalid. ``per_source``: those costs, if already computed."""
+    diff = source_costs(image, src_images, warp, depth, truncation) if per_source is None else per_source
+    valid = ~torch.isinf(diff[0])
     # a source that does not see the point says nothing about it: leave it out of the best top_k
-    seen = inside & (z > 0)
-    diff = torch.where(seen, diff, torch.full_like(diff, 2.0 * truncation))
-    best = diff.topk(min(top_k, num_src), dim=0, largest=False).values  # [k, h, w]
+    diff = torch.where(torch.isfinite(diff), diff, torch.full_like(diff, 2.0 * truncation))
+    best = diff.topk(min(top_k, diff.shape[0]), dim=0, largest=False).values  # [k, h, w]
     usable = best <= truncation
     count = usable.sum(0)
     cost = torch.where(usable, best, torch.zeros_like(best)).sum(0) / count.clamp_min(1)
@@ -113,10 +126,51 @@ def colour_cost(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch
     return torch.where(valid, cost, torch.full_like(cost, float("inf")))
 
 
+def segment_costs(per_source: torch.Tensor, segments: torch.Tensor, band: torch.Tensor, invalid_cost: float,
+                  keep_fraction: float = 0.5, min_seen: float = 0.5, num_segments: int | None = None) -> torch.Tensor:
+    """[K, S] cost of each slot's depths over each segment's edge band, aggregated per source first.
+
+    ``per_source`` [K, M, h, w] from :func:`source_costs`. Per slot, segment and source: the mean cost over the
+    band pixels that source sees (a pixel without a depth in the slot counts as ``invalid_cost``); a source
+    counts only if it sees at least ``min_seen`` of them; the segment's cost is the mean of the best
+    ``keep_fraction`` of the sources that count (at least one; none: ``invalid_cost``). ``num_segments``: S
+    (default: the largest id + 1). A per-pixel minimum
+    over sources (``colour_cost``) finds, for almost any plane, two sources where a uniform face stays on
+    itself; a wrong plane moves the outline in most sources at once, which only a per-source mean sees."""
+    num_slots, num_src = per_source.shape[:2]
+    if num_segments is None:
+        num_segments = int(segments.max()) + 1 if segments.numel() and int(segments.max()) >= 0 else 0
+    if num_segments == 0:
+        return torch.zeros(num_slots, 0, dtype=per_source.dtype, device=per_source.device)
+    counted = ((segments >= 0) & band).flatten()
+    seg = segments.flatten()[counted]  # [n]
+    cost = per_source.flatten(2)[..., counted]  # [K, M, n]
+    invalid = torch.isinf(cost)
+    seen = ~torch.isnan(cost)  # invalid depth: seen and counted at invalid_cost
+    bounded = torch.where(invalid, torch.full_like(cost, invalid_cost), torch.nan_to_num(cost, nan=0.0))
+    band_size = torch.bincount(seg, minlength=num_segments).to(cost.dtype)  # [S]
+    sums = torch.zeros(num_slots, num_src, num_segments, dtype=cost.dtype, device=cost.device)
+    sums.index_add_(2, seg, bounded * seen)
+    seen_count = torch.zeros_like(sums).index_add_(2, seg, seen.to(cost.dtype))
+    mean = sums / seen_count.clamp_min(1.0)  # [K, M, S]
+    counts = seen_count >= min_seen * band_size.clamp_min(1.0)
+    ranked = torch.where(counts, mean, torch.full_like(mean, float("inf"))).sort(1).values  # [K, M, S]
+    usable = counts.sum(1)  # [K, S]
+    keep = torch.ceil(keep_fraction * usable.to(cost.dtype)).clamp_min(1.0)  # [K, S]
+    rank = torch.arange(num_src, device=cost.device, dtype=cost.dtype).view(1, -1, 1)
+    take = rank < keep[:, None]
+    total = torch.where(take & torch.isfinite(ranked), ranked, torch.zeros_like(ranked)).sum(1)
+    return torch.where(usable > 0, total / keep, torch.full_like(total, invalid_cost))
+
+
 def select_depth(costs: torch.Tensor, segments: torch.Tensor, band: torch.Tensor, window: int, sweep_slot: int,
-                 sweep_penalty: float, invalid_cost: float) -> torch.Tensor:
+                 sweep_penalty: float, invalid_cost: float, segment_cost: torch.Tensor | None = None,
+                 segment_extra: torch.Tensor | None = None) -> torch.Tensor:
     """Slot index per pixel [h, w] minimising segment-mean + window-mean cost; ``costs`` [K, h, w] (inf = no
-    candidate there, counted as ``invalid_cost`` in the means so that a plane valid on part of a face gains nothing)."""
+    candidate there, counted as ``invalid_cost`` in the means so that a plane valid on part of a face gains nothing).
+
+    ``segment_cost`` [K, S] (:func:`segment_costs`) replaces the band mean of ``costs`` as the segment term, plus
+    ``segment_extra`` [K, h, w] per pixel (e.g. a penalty for a neighbour's plane)."""
     num_slots, h, w = costs.shape
     finite = ~torch.isinf(costs)  # the slot has a depth here
     known = torch.isfinite(costs)  # ... and some source sees it
@@ -125,7 +179,13 @@ def select_depth(costs: torch.Tensor, segments: torch.Tensor, band: torch.Tensor
     # segment means per slot ([S, K]); pixels without a segment use their own cost only
     num_segments = int(segments.max()) + 1 if int(segments.max()) >= 0 else 0
     seg_part = torch.zeros_like(bounded)
-    if num_segments:
+    if num_segments and segment_cost is not None:
+        seg = segments.flatten()
+        seg_part = torch.where(seg >= 0, segment_cost.to(costs.dtype)[:, seg.clamp_min(0)],
+                               torch.zeros_like(bounded.flatten(1))).view(num_slots, h, w)
+        if segment_extra is not None:
+            seg_part = seg_part + torch.where(segments >= 0, segment_extra, torch.zeros_like(segment_extra))
+    elif num_segments:
         seg = segments.flatten()
         inseg = seg >= 0
         counted = inseg & band.flatten()

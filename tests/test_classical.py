@@ -358,3 +358,47 @@ def test_two_stage_predict_matches_its_parts():
     assert not none.outputs[-1]["seeds_bhw"].any() and not none.outputs[-1]["from_prior_bhw"].any()
     with pytest.raises(Exception, match="src_sweep_depths"):
         model.predict(ref, srcs, K, poses[0], poses[1:], src_sweep_depths=truths[:2])
+
+
+def test_span_test_separates_faces_whose_step_the_blur_spreads():
+    """Two uniform faces 0.04 apart, their step antialiased over 3 pixels: with the blur every neighbour step is
+    below the threshold and the faces merge; the span test keeps them apart, and splits nothing else."""
+    from mvsa.classical_segments import connected_components, neighbour_links
+
+    ramp = torch.tensor([0.30] * 10 + [0.29, 0.28, 0.27] + [0.26] * 10)  # a step of 0.04 over 3 pixels
+    image = ramp.view(1, 1, -1).expand(3, 8, -1).contiguous()
+    merged = connected_components(*neighbour_links(image, 0.012, 1.0))
+    split = connected_components(*neighbour_links(image, 0.012, 1.0, span_threshold=0.03))
+    assert int(merged.max()) == 0
+    assert int(split[:, :9].max()) == int(split[:, :9].min()) != int(split[:, -9:].min()) == int(split[:, -9:].max())
+    flat = torch.full((3, 8, 20), 0.5)
+    assert int(connected_components(*neighbour_links(flat, 0.012, 1.0, span_threshold=0.03)).max()) == 0
+
+
+def test_segment_cost_sees_a_plane_that_most_sources_reject():
+    """Per pixel the best 2 of 7 sources can always be found for a wrong plane of a uniform face; per source over
+    the band, the wrong plane is off in 5 of 7 sources and the right one in none."""
+    from mvsa.classical_select import colour_cost, segment_costs
+
+    g = torch.Generator().manual_seed(0)
+    h, w, M = 6, 8, 7
+    right = 0.01 * torch.rand(M, h, w, generator=g)  # small costs everywhere
+    wrong = torch.cat([torch.zeros(2, h, w), 0.06 + 0.02 * torch.rand(M - 2, h, w, generator=g)])
+    per_source = torch.stack([right, wrong])  # [K=2, M, h, w]
+    segments = torch.zeros(h, w, dtype=torch.long)
+    band = torch.ones(h, w, dtype=torch.bool)
+    pixel = torch.stack([colour_cost(None, None, None, None, 0.08, 2, per_source=c) for c in per_source])
+    assert float(pixel[1].mean()) < float(pixel[0].mean())  # what the per-pixel best-2 says
+    seg = segment_costs(per_source, segments, band, invalid_cost=0.08, keep_fraction=0.5)  # [2, 1]
+    assert float(seg[0, 0]) < 0.01 < 0.03 < float(seg[1, 0])  # best 4 of 7: two zeros and two ~0.07
+    # a source that sees under half of the band does not count; one that sees nothing either
+    unseen = per_source.clone()
+    unseen[0, :4, :, : w // 2 + 1] = float("nan")
+    unseen[0, 4:] = float("nan")
+    assert float(segment_costs(unseen, segments, band, 0.08)[0, 0]) == pytest.approx(0.08)
+    unseen[0, :4] = right[:4]  # four sources see all of it: the best 2 of them
+    assert float(segment_costs(unseen, segments, band, 0.08)[0, 0]) == pytest.approx(float(right[:4].mean((1, 2)).sort().values[:2].mean()))
+    # a pixel without a depth in the slot counts at the invalid cost, so a plane valid on part of a face gains nothing
+    partial = per_source.clone()
+    partial[0, :, :, : w // 2] = float("inf")
+    assert float(segment_costs(partial, segments, band, 0.08)[0, 0]) > 0.03
