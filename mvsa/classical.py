@@ -41,7 +41,7 @@ import torch
 import torch.nn.functional as F
 
 from mvsa.camera import camera_rays, resize_intrinsics
-from mvsa.classical_consistency import seed_agreement
+from mvsa.classical_consistency import seed_agreement, visibility_votes
 from mvsa.classical_ground import ground_normal, ground_sweep
 from mvsa.classical_planes import fit_planes, plane_inverse_depth
 from mvsa.classical_select import candidate_table, colour_cost, depth_warp, segment_costs, select_depth, source_costs
@@ -50,7 +50,7 @@ from mvsa.inputs import images_channels_first
 from mvsa.planesweep import PlaneSweep, PlaneSweepConfig, PlaneSweepInputError, _as_float_images
 from mvsa.prediction import MVSAPrediction
 
-__all__ = ["ClassicalConfig", "Classical", "complete_depth", "CompletionInputs"]
+__all__ = ["ClassicalConfig", "Classical", "complete_depth", "CompletionInputs", "CompletionState", "prepare_completion"]
 
 
 @dataclass
@@ -139,6 +139,16 @@ class ClassicalConfig:
     frames, tau of the completed depth 1 -> 0.5: room none / low / full 63.6 / 68.8 / 76.1 -> 64.3 / 69.0 / 76.1,
     objects 44.9 / 58.5 / 76.3 -> 45.7 / 58.3 / 76.3, outdoor 16.6 / 19.2 / 39.4 -> 15.6 / 19.1 / 39.4 %; on
     frames 0/4/8/12 of room/none 64.5 -> 68.6 % (0.3 and 0.7: within 1 point of 0.5 with the span test)."""
+    geometric_weight: float = 0.03
+    """With the sources' own completed depths (``predict(src_completed_depths=...)``, what ``mvsa_splat precompute``
+    passes), the segment term of each candidate also gets this weight times the share of the sources' votes that
+    see through it (mvsa.classical_consistency.visibility_votes; 0 = off; without them: no term). A wrong plane
+    that matches as well photometrically (an edge-bound face tilted about its best edge) is where the other views'
+    own completions found the face. 16 views 320x240, frames 1/5/9/13, tau of the completed depth with 0 / 0.01 /
+    0.03 / 0.1: room/none 73.3 / 74.7 / 79.5 / 76.3 %; 0 / 0.02 / 0.03 / 0.05: objects/none 51.8 / 54.2 / 54.2 /
+    54.3, room/low 78.0 / 78.3 / 78.2 / 77.9 %."""
+    geometric_rel_tol: float = 0.03
+    """... a source agrees with a depth within this fraction of it."""
     cost_window: int = 3
     """Window (completion pixels, odd) of the local part of the cost; the segment mean is the other part."""
     sweep_penalty: float = 0.004
@@ -179,6 +189,8 @@ class CompletionInputs:
     fill_depth: torch.Tensor | None = None  # [h, w] the sweep candidate's depth (None: sweep_depth)
     neighbour_depths: torch.Tensor | None = None  # [M, hs, ws] the sources' own sweep depths (None: no seed check)
     neighbour_K: torch.Tensor | None = None  # [M, 3, 3] at (hs, ws)
+    neighbour_completed: torch.Tensor | None = None  # [M, hc, wc] the sources' own completed depths (None: no vote)
+    neighbour_completed_K: torch.Tensor | None = None  # [M, 3, 3] at (hc, wc)
 
 
 def _working_size(height: int, width: int, max_pixels: int) -> tuple[int, int]:
@@ -284,14 +296,47 @@ def _plane_depth(theta: torch.Tensor, planes: torch.Tensor, rays: torch.Tensor) 
     return torch.where(valid, 1.0 / torch.where(valid, rho, torch.ones_like(rho)), torch.zeros_like(rho))
 
 
-def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[str, torch.Tensor]:
-    """Planar completion + hypothesis selection of one view on the completion grid (steps 2-4 of the module
-    docstring).
+def geometric_segment_cost(depths: torch.Tensor, segments: torch.Tensor, inputs: CompletionInputs,
+                           rel_tol: float) -> torch.Tensor:
+    """[K, S] per candidate and segment: the share of the sources' votes that see through its depths
+    (mvsa.classical_consistency.visibility_votes against the sources' own completions), over the segment's
+    pixels that got a vote; 0.5 where none did."""
+    agree, against = visibility_votes(depths.float(), inputs.K, inputs.world_T_cam, inputs.neighbour_completed,
+                                      inputs.neighbour_completed_K, inputs.src_world_T_cam, rel_tol)
+    num_slots = depths.shape[0]
+    num_segments = int(segments.max()) + 1 if int(segments.max()) >= 0 else 0
+    if num_segments == 0:
+        return torch.zeros(num_slots, 0, dtype=torch.float32, device=depths.device)
+    votes = (agree + against).float()
+    share = against.float() / votes.clamp_min(1.0)  # [K, h, w]
+    inseg = (segments >= 0).flatten()
+    seg = segments.flatten()[inseg]
+    voted = (votes > 0).flatten(1)[:, inseg].float()  # [K, n]
+    sums = torch.zeros(num_slots, num_segments, device=depths.device).index_add_(1, seg, share.flatten(1)[:, inseg] * voted)
+    counts = torch.zeros_like(sums).index_add_(1, seg, voted)
+    return torch.where(counts > 0, sums / counts.clamp_min(1.0), torch.full_like(sums, 0.5))
 
-    Returns ``depth`` [h, w] (float32), ``from_prior`` [h, w] bool, ``cost`` [h, w] (photometric cost of
-    the chosen depth), ``segments`` [h, w], ``planes`` [h, w] (plane id, -1 = the sweep's depth),
-    ``theta`` [P, 3] and ``seeds`` [h, w] bool (the pixels that seeded the planes).
-    """
+
+@dataclass
+class CompletionState:
+    """Everything ``complete_depth`` computes before the selection (what the sources' votes do not change), so a
+    second completion of the same view with its sources' completions (``mvsa_splat precompute``'s two-stage flow)
+    only re-selects."""
+
+    segments: torch.Tensor  # [h, w] long, -1 = none
+    seeds: torch.Tensor  # [h, w] bool
+    theta: torch.Tensor  # [P, 3] float64
+    slots: torch.Tensor  # [K - 1, h, w] plane id per candidate slot (-1 = none)
+    depths: torch.Tensor  # [K, h, w] float64 candidate depths, the sweep's last (0 = none)
+    costs: torch.Tensor  # [K, h, w] per-pixel photometric cost (with the neighbour penalty)
+    segment_cost: torch.Tensor | None  # [K, S] photometric segment term
+    extra: torch.Tensor  # [K, h, w] the neighbour penalty
+    cost_band: torch.Tensor  # [h, w] bool
+
+
+def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> CompletionState:
+    """Steps 2-4 of the module docstring up to the selection: segments, seeds, planes, candidates and their
+    photometric costs."""
     h, w = inputs.sweep_depth.shape
     rays = camera_rays(inputs.K.double(), h, w)  # [h, w, 3], z = 1
     segments = segment_image(inputs.image, config)
@@ -330,16 +375,36 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig) -> dict[st
     segment_cost = None
     if config.segment_sources < 1.0:
         segment_cost = segment_costs(per_source, segments, cost_band, config.cost_truncation, config.segment_sources)
-    del per_source
-    choice = select_depth(costs + config.neighbour_penalty * foreign, segments, cost_band, config.cost_window,
-                          len(depths) - 1, config.sweep_penalty, config.cost_truncation, segment_cost,
-                          config.neighbour_penalty * foreign.to(costs.dtype))
-    depth = torch.stack(depths).gather(0, choice[None])[0]
-    planes = torch.stack(slots + [torch.full_like(propagated, -1)]).gather(0, choice[None])[0]
-    from_prior = planes >= 0
+    extra = config.neighbour_penalty * foreign.to(costs.dtype)
+    return CompletionState(segments, confident, theta, torch.stack(slots), torch.stack(depths), costs + extra,
+                           segment_cost, extra, cost_band)
+
+
+def complete_depth(inputs: CompletionInputs, config: ClassicalConfig,
+                   state: CompletionState | None = None) -> dict[str, torch.Tensor]:
+    """Planar completion + hypothesis selection of one view on the completion grid (steps 2-4 of the module
+    docstring).
+
+    Returns ``depth`` [h, w] (float32), ``from_prior`` [h, w] bool, ``cost`` [h, w] (photometric cost of
+    the chosen depth), ``segments`` [h, w], ``planes`` [h, w] (plane id, -1 = the sweep's depth),
+    ``theta`` [P, 3], ``seeds`` [h, w] bool (the pixels that seeded the planes) and ``state`` (the
+    :class:`CompletionState`; passed back with the same ``inputs``, only the selection is redone).
+    """
+    state = prepare_completion(inputs, config) if state is None else state
+    segment_cost = state.segment_cost
+    if inputs.neighbour_completed is not None and config.geometric_weight > 0 and segment_cost is not None:
+        segment_cost = segment_cost + config.geometric_weight * geometric_segment_cost(
+            state.depths, state.segments, inputs, config.geometric_rel_tol)
+    num_slots = state.depths.shape[0]
+    choice = select_depth(state.costs, state.segments, state.cost_band, config.cost_window, num_slots - 1,
+                          config.sweep_penalty, config.cost_truncation, segment_cost, state.extra)
+    depth = state.depths.gather(0, choice[None])[0]
+    none = torch.full_like(state.segments, -1)[None]
+    planes = torch.cat((state.slots, none)).gather(0, choice[None])[0]
+    cost = (state.costs - state.extra).gather(0, choice[None])[0]
     return {
-        "depth": depth.float(), "from_prior": from_prior, "cost": costs.gather(0, choice[None])[0].float().nan_to_num(config.cost_truncation),
-        "segments": segments, "planes": planes, "theta": theta, "seeds": confident,
+        "depth": depth.float(), "from_prior": planes >= 0, "cost": cost.float().nan_to_num(config.cost_truncation),
+        "segments": state.segments, "planes": planes, "theta": state.theta, "seeds": state.seeds, "state": state,
     }
 
 
@@ -408,6 +473,9 @@ class Classical:
         src_K: torch.Tensor | None = None,
         src_sweep_depths: torch.Tensor | None = None,
         sweep: MVSAPrediction | None = None,
+        src_completed_depths: torch.Tensor | None = None,
+        fill: MVSAPrediction | None = None,
+        states: list | None = None,
     ) -> MVSAPrediction:
         """Depth of each reference image from its source views (arguments as ``PlaneSweep.predict``).
 
@@ -422,6 +490,10 @@ class Classical:
         of each source with its own sources; 0 = none, K = ``src_K`` resized to (hs, ws)): a seed must then
         agree with ``seed_min_agree`` of them. ``sweep``: this call's own ``sweep_views`` result, if already
         computed (it is not recomputed). Without them: one frame on its own, no seed check.
+        ``src_completed_depths`` [B, M, hc, wc]: the sources' own completions (``outputs[-1]["depth_bhw"]`` of
+        their ``predict``), whose votes join the selection (``geometric_weight``). A second call for the same
+        references with the same arguments can skip the work the votes do not change: ``fill`` (the previous
+        call's ``outputs[-1]["fill"]``) and ``states`` (its ``outputs[-1]["states"]``, one per reference).
         """
         cfg = self.config
         swept = sweep if sweep is not None else self.sweep_views(
@@ -446,9 +518,11 @@ class Classical:
         srcs_c = _resize(srcs.flatten(0, 1), (h, w)).view(batch, num_src, 3, h, w)
         K_c, src_K_c = resize_intrinsics(K, (H, W), (h, w)), resize_intrinsics(src_K, (H, W), (h, w))
         fill_depth = [None] * batch
+        filled = None
         if self.fill_sweep is not None:
-            filled = self.fill_sweep.predict(ref_image, src_images, K, ref_world_T_cam, src_world_T_cam,
-                                             depth_range=depth_range, num_refinements=num_refinements, src_K=src_K)
+            filled = fill if fill is not None else self.fill_sweep.predict(
+                ref_image, src_images, K, ref_world_T_cam, src_world_T_cam, depth_range=depth_range,
+                num_refinements=num_refinements, src_K=src_K)
             fill_depth = _resize_depth(filled.outputs[-1]["depth_bhw"].to(device), (h, w))
             swept_depth = filled.depth
         else:
@@ -465,14 +539,24 @@ class Classical:
                 raise PlaneSweepInputError(f"src_sweep_depths must be [B, M, h, w] = [{batch}, {num_src}, h, w], "
                                            f"got {list(neighbours.shape)}")
             neighbour_K = resize_intrinsics(src_K, (H, W), tuple(neighbours.shape[-2:]))
+        completed, completed_K = [None] * batch, [None] * batch
+        if src_completed_depths is not None:
+            completed = torch.as_tensor(src_completed_depths).to(device=device, dtype=torch.float32)
+            completed = completed[None] if completed.dim() == 3 else completed
+            if tuple(completed.shape[:2]) != (batch, num_src):
+                raise PlaneSweepInputError(f"src_completed_depths must be [B, M, h, w] = [{batch}, {num_src}, h, w], "
+                                           f"got {list(completed.shape)}")
+            completed_K = resize_intrinsics(src_K, (H, W), tuple(completed.shape[-2:]))
 
+        kept_states = []
         depth_out, grids = [], {"depth_bhw": [], "cost_bhw": [], "from_prior_bhw": [], "segments_bhw": [], "seeds_bhw": []}
         for b in range(batch):
             lo, hi = (float(v.reshape(-1)[b if v.numel() > 1 else 0]) for v in swept.depth_ranges[0])
             inputs = CompletionInputs(refs_c[b], srcs_c[b], K_c[b], src_K_c[b], ref_pose[b], src_pose[b],
                                       sweep_depth[b], sweep_score[b], (lo, hi), fill_depth[b],
-                                      neighbours[b], neighbour_K[b])
-            done = complete_depth(inputs, cfg)
+                                      neighbours[b], neighbour_K[b], completed[b], completed_K[b])
+            done = complete_depth(inputs, cfg, None if states is None else states[b])
+            kept_states.append(done["state"])
             for key, name in (("depth", "depth_bhw"), ("cost", "cost_bhw"), ("from_prior", "from_prior_bhw"),
                               ("segments", "segments_bhw"), ("seeds", "seeds_bhw")):
                 grids[name].append(done[key])
@@ -484,6 +568,8 @@ class Classical:
             prior = _plane_depth(done["theta"], planes, rays_full[b])
             depth_out.append(torch.where(prior > 0, prior, full_sweep[b].double()).float())
         depth = torch.stack(depth_out)
-        outputs = list(swept.outputs) + [{name: torch.stack(v) for name, v in grids.items()}]
+        last = {name: torch.stack(v) for name, v in grids.items()}
+        last["states"], last["fill"] = kept_states, filled  # for a second call (see the docstring)
+        outputs = list(swept.outputs) + [last]
         return MVSAPrediction(depth=depth[0] if unbatched else depth, sky=None,
                               depth_ranges=swept.depth_ranges, outputs=outputs)

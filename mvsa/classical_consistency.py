@@ -18,7 +18,7 @@ import torch
 
 from mvsa.geometry import reproject_depth, sample_image
 
-__all__ = ["seed_agreement"]
+__all__ = ["seed_agreement", "visibility_votes"]
 
 
 def seed_agreement(
@@ -56,3 +56,42 @@ def seed_agreement(
         agree = valid & (z[0] > 0) & inside[0] & (measured[0] > 0) & ((measured[0] - z[0]).abs() < rel_tol * z[0])
         counts += agree.to(torch.int32)
     return counts
+
+
+def visibility_votes(
+    depths: torch.Tensor,  # [K, h, w] candidate depth maps of the reference (0 = none)
+    K: torch.Tensor,  # [3, 3] at (h, w)
+    world_T_cam: torch.Tensor,  # [4, 4]
+    src_depths: torch.Tensor,  # [M, hs, ws] the sources' own completed depths (0 = none)
+    src_K: torch.Tensor,  # [M, 3, 3] at (hs, ws)
+    src_world_T_cam: torch.Tensor,  # [M, 4, 4]
+    rel_tol: float = 0.03,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per candidate and pixel, how many sources confirm its depth and how many see *through* it: ``(agree,
+    against)``, each ``[K, h, w]`` int32 (ACMM's geometric consistency, with COLMAP's free-space reasoning).
+
+    The point is moved into each source (depth ``z_s``) as in :func:`seed_agreement`. The source's own depth
+    ``d`` there agrees when within ``rel_tol`` of ``z_s``. It is against when ``d > z_s (1 + rel_tol)``: the
+    source saw a surface behind the point, so the point would have hidden it. A nearer ``d`` is an occluder in
+    that view and says nothing about the point. Computed in float32 (a 3 % tolerance; K candidates x M sources
+    reprojections per view).
+    """
+    f64 = torch.float32
+    device = depths.device
+    num, h, w = depths.shape
+    agree = torch.zeros(depths.shape, dtype=torch.int32, device=device)
+    against = torch.zeros_like(agree)
+    valid = torch.isfinite(depths) & (depths > 0)
+    if not bool(valid.any()) or src_depths.shape[0] == 0:
+        return agree, against
+    ref_depth = torch.where(valid, depths.to(f64), 0.0)  # [K, h, w]
+    K_ref, pose = K.to(device=device, dtype=f64), world_T_cam.to(device=device, dtype=f64)
+    for src_depth, K_s, pose_s in zip(src_depths.to(device=device, dtype=f64), src_K.to(device=device, dtype=f64),
+                                      src_world_T_cam.to(device=device, dtype=f64)):
+        uv, z = reproject_depth(ref_depth, K_ref, pose, K_s, pose_s)  # [K, h, w, 2], [K, h, w]
+        clean = torch.where(torch.isfinite(src_depth) & (src_depth > 0), src_depth, 0.0)
+        measured, inside = sample_image(clean[None].expand(num, -1, -1).contiguous(), uv, mode="nearest")  # [K, h, w]
+        usable = valid & (z > 0) & inside & (measured > 0)
+        agree += (usable & ((measured - z).abs() < rel_tol * z)).to(torch.int32)
+        against += (usable & (measured > (1.0 + rel_tol) * z)).to(torch.int32)
+    return agree, against

@@ -358,6 +358,17 @@ def test_two_stage_predict_matches_its_parts():
     assert not none.outputs[-1]["seeds_bhw"].any() and not none.outputs[-1]["from_prior_bhw"].any()
     with pytest.raises(Exception, match="src_sweep_depths"):
         model.predict(ref, srcs, K, poses[0], poses[1:], src_sweep_depths=truths[:2])
+    # stage 2b: the sources' completions vote; reusing stage 2a's fill sweep and states gives the same maps
+    model = Classical(ClassicalConfig(sweep=PlaneSweepConfig(num_planes=48, max_working_pixels=W * H)))
+    first = model.predict(ref, srcs, K, poses[0], poses[1:], sweep=swept, src_sweep_depths=truths)
+    voted = model.predict(ref, srcs, K, poses[0], poses[1:], sweep=swept, src_sweep_depths=truths,
+                          src_completed_depths=truths)
+    reused = model.predict(ref, srcs, K, poses[0], poses[1:], sweep=swept, src_sweep_depths=truths,
+                           src_completed_depths=truths, fill=first.outputs[-1]["fill"],
+                           states=first.outputs[-1]["states"])
+    torch.testing.assert_close(reused.depth, voted.depth, rtol=0, atol=0)
+    with pytest.raises(Exception, match="src_completed_depths"):
+        model.predict(ref, srcs, K, poses[0], poses[1:], src_completed_depths=truths[:2])
 
 
 def test_span_test_separates_faces_whose_step_the_blur_spreads():
@@ -402,3 +413,56 @@ def test_segment_cost_sees_a_plane_that_most_sources_reject():
     partial = per_source.clone()
     partial[0, :, :, : w // 2] = float("inf")
     assert float(segment_costs(partial, segments, band, 0.08)[0, 0]) > 0.03
+
+
+def test_visibility_votes_confirm_the_surface_and_reject_free_space():
+    """Against the sources' true depths: the true depth is confirmed, a depth in front of the surface (in the free
+    space between camera and surface) is seen through, one behind it is hidden and gets no vote; any scale."""
+    from mvsa.classical_consistency import visibility_votes
+
+    _, _, Kt, poses, depths = _box_pair()
+    truth = depths[0]
+    valid = truth > 0
+    candidates = torch.stack([truth, truth * 0.85, truth * 1.3])  # [3, h, w]
+    agree, against = visibility_votes(candidates, Kt, poses[0], depths[1:], Kt.expand(3, 3, 3), poses[1:], 0.03)
+    assert float((agree[0][valid] >= 2).float().mean()) > 0.8 and float((against[0][valid] == 0).float().mean()) > 0.9
+    assert float((against[1][valid] >= 2).float().mean()) > 0.8 and float((agree[1][valid] == 0).float().mean()) > 0.9
+    assert float(((agree[2] + against[2])[valid] == 0).float().mean()) > 0.8
+    poses37 = poses.clone()
+    poses37[:, :3, 3] *= 37.0
+    agree37, against37 = visibility_votes(candidates * 37.0, Kt, poses37[0], depths[1:] * 37.0, Kt.expand(3, 3, 3),
+                                          poses37[1:], 0.03)
+    assert float((agree37 == agree).float().mean()) > 0.999 and float((against37 == against).float().mean()) > 0.999
+
+
+def test_the_sources_completions_vote_down_a_wrong_plane():
+    """``geometric_segment_cost``: a candidate 10 % too near on part of the view is seen through by the sources'
+    own (here: true) completions in the segments it covers; the true depth is not. End to end, with planted wrong
+    seeds and no seed check, the votes do not lower tau; with weight 0 nothing changes."""
+    from mvsa.classical import geometric_segment_cost, segment_image
+
+    K, views, Kt, poses, depths = _box_pair()
+    truth = depths[0]
+    image = torch.from_numpy(views[0][0]).permute(2, 0, 1).float() / 255.0
+    config = ClassicalConfig()
+    segments = segment_image(image, config)
+    inputs = _inputs(K, views, truth.float(), torch.zeros_like(truth).float())
+    inputs.neighbour_completed, inputs.neighbour_completed_K = depths[1:].float(), Kt.expand(3, 3, 3)
+    near = truth.clone()
+    near[:, : W // 2] *= 0.9
+    cost = geometric_segment_cost(torch.stack([truth, near]), segments, inputs, 0.03)  # [2, S]
+    covered = torch.bincount(segments[:, : W // 2][segments[:, : W // 2] >= 0], minlength=cost.shape[1])
+    size = torch.bincount(segments[segments >= 0], minlength=cost.shape[1])
+    big = (covered > 0.5 * size) & (size > 30)
+    assert bool(big.any())
+    assert bool((cost[0][big] < 0.2).all()) and bool((cost[1][big] > cost[0][big] + 0.3).all()), (cost[:, big], size[big])
+
+    depth, score, _ = _edge_sweep(image, truth, config, wrong_fraction=0.4, seed=5)
+    plain = complete_depth(_inputs(K, views, depth, score), config)
+    inputs = _inputs(K, views, depth, score)
+    inputs.neighbour_completed, inputs.neighbour_completed_K = depths[1:].float(), Kt.expand(3, 3, 3)
+    voted = complete_depth(inputs, config)
+    valid = truth > 0
+    assert _tau(voted["depth"].double(), truth, valid) >= _tau(plain["depth"].double(), truth, valid)
+    off = complete_depth(inputs, ClassicalConfig(geometric_weight=0.0))
+    assert torch.equal(off["depth"], plain["depth"])

@@ -366,6 +366,11 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         settings["classical_seed_check"] = [estimator.model.config.seed_min_agree, estimator.model.config.seed_rel_tol]
     if estimator.kind == "classical" and getattr(estimator.model.config, "ground_sweep", False):  # maps before it differ
         settings["classical_ground_sweep"] = [True, estimator.model.config.ground_margin]
+    if estimator.kind == "classical":  # the selection's per-source segment cost and the span edge test change the maps
+        cfg = estimator.model.config
+        settings["classical_selection"] = [cfg.segment_sources, cfg.edge_span_threshold]
+        if hasattr(estimator.model, "frame_kwargs") and cfg.geometric_weight > 0:  # the sources' completions vote
+            settings["classical_geometric"] = [cfg.geometric_weight, cfg.geometric_rel_tol]
     return settings
 
 
