@@ -408,6 +408,18 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig,
     }
 
 
+def _source_maps(maps, name: str, batch: int, num_src: int, src_K: torch.Tensor, size_hw: tuple[int, int], device):
+    """Per-source depth maps given to ``predict`` ([B, M, h, w], or [M, h, w] unbatched) as float32 on ``device``
+    with their K at (h, w); ([None] * B, [None] * B) when not given."""
+    if maps is None:
+        return [None] * batch, [None] * batch
+    maps = torch.as_tensor(maps).to(device=device, dtype=torch.float32)
+    maps = maps[None] if maps.dim() == 3 else maps
+    if maps.dim() != 4 or tuple(maps.shape[:2]) != (batch, num_src):
+        raise PlaneSweepInputError(f"{name} must be [B, M, h, w] = [{batch}, {num_src}, h, w], got {list(maps.shape)}")
+    return maps, resize_intrinsics(src_K, size_hw, tuple(maps.shape[-2:]))
+
+
 def _batched(x, shape: tuple[int, ...], name: str, device) -> torch.Tensor:
     x = torch.as_tensor(x)
     if not torch.is_floating_point(x):
@@ -531,22 +543,9 @@ class Classical:
         full_sweep = full_sweep[None] if unbatched else full_sweep
         rays_full = camera_rays(K, H, W)  # [B, H, W, 3]
 
-        neighbours, neighbour_K = [None] * batch, [None] * batch
-        if src_sweep_depths is not None:
-            neighbours = torch.as_tensor(src_sweep_depths).to(device=device, dtype=torch.float32)
-            neighbours = neighbours[None] if neighbours.dim() == 3 else neighbours
-            if tuple(neighbours.shape[:2]) != (batch, num_src):
-                raise PlaneSweepInputError(f"src_sweep_depths must be [B, M, h, w] = [{batch}, {num_src}, h, w], "
-                                           f"got {list(neighbours.shape)}")
-            neighbour_K = resize_intrinsics(src_K, (H, W), tuple(neighbours.shape[-2:]))
-        completed, completed_K = [None] * batch, [None] * batch
-        if src_completed_depths is not None:
-            completed = torch.as_tensor(src_completed_depths).to(device=device, dtype=torch.float32)
-            completed = completed[None] if completed.dim() == 3 else completed
-            if tuple(completed.shape[:2]) != (batch, num_src):
-                raise PlaneSweepInputError(f"src_completed_depths must be [B, M, h, w] = [{batch}, {num_src}, h, w], "
-                                           f"got {list(completed.shape)}")
-            completed_K = resize_intrinsics(src_K, (H, W), tuple(completed.shape[-2:]))
+        neighbours, neighbour_K = _source_maps(src_sweep_depths, "src_sweep_depths", batch, num_src, src_K, (H, W), device)
+        completed, completed_K = _source_maps(src_completed_depths, "src_completed_depths", batch, num_src, src_K,
+                                              (H, W), device)
 
         kept_states = []
         depth_out, grids = [], {"depth_bhw": [], "cost_bhw": [], "from_prior_bhw": [], "segments_bhw": [], "seeds_bhw": []}
