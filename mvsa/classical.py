@@ -328,7 +328,7 @@ class CompletionState:
     theta: torch.Tensor  # [P, 3] float64
     slots: torch.Tensor  # [K - 1, h, w] plane id per candidate slot (-1 = none)
     depths: torch.Tensor  # [K, h, w] float64 candidate depths, the sweep's last (0 = none)
-    costs: torch.Tensor  # [K, h, w] per-pixel photometric cost (with the neighbour penalty)
+    costs: torch.Tensor  # [K, h, w] per-pixel photometric cost
     segment_cost: torch.Tensor | None  # [K, S] photometric segment term
     extra: torch.Tensor  # [K, h, w] the neighbour penalty
     cost_band: torch.Tensor  # [h, w] bool
@@ -366,8 +366,7 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     depths = [plane_depth(planes) for planes in slots] + [sweep]
     per_source = torch.stack([source_costs(inputs.image, inputs.src_images, warp, depth, config.cost_truncation)
                               for depth in depths])  # [K, M, h, w]
-    costs = torch.stack([colour_cost(inputs.image, inputs.src_images, warp, depth, config.cost_truncation,
-                                     config.cost_top_k, per_source=cost) for depth, cost in zip(depths, per_source)])  # [K, h, w]
+    costs = torch.stack([colour_cost(cost, config.cost_truncation, config.cost_top_k) for cost in per_source])  # [K, h, w]
     num_segments = max(int(segments.max()) + 1, 1)
     foreign = torch.stack([(planes >= 0) & (planes % num_segments != segments) for planes in slots]
                           + [torch.zeros_like(segments, dtype=torch.bool)])
@@ -376,7 +375,7 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     if config.segment_sources < 1.0:
         segment_cost = segment_costs(per_source, segments, cost_band, config.cost_truncation, config.segment_sources)
     extra = config.neighbour_penalty * foreign.to(costs.dtype)
-    return CompletionState(segments, confident, theta, torch.stack(slots), torch.stack(depths), costs + extra,
+    return CompletionState(segments, confident, theta, torch.stack(slots), torch.stack(depths), costs,
                            segment_cost, extra, cost_band)
 
 
@@ -396,12 +395,12 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig,
         segment_cost = segment_cost + config.geometric_weight * geometric_segment_cost(
             state.depths, state.segments, inputs, config.geometric_rel_tol)
     num_slots = state.depths.shape[0]
-    choice = select_depth(state.costs, state.segments, state.cost_band, config.cost_window, num_slots - 1,
-                          config.sweep_penalty, config.cost_truncation, segment_cost, state.extra)
+    choice = select_depth(state.costs + state.extra, state.segments, state.cost_band, config.cost_window,
+                          num_slots - 1, config.sweep_penalty, config.cost_truncation, segment_cost, state.extra)
     depth = state.depths.gather(0, choice[None])[0]
     none = torch.full_like(state.segments, -1)[None]
     planes = torch.cat((state.slots, none)).gather(0, choice[None])[0]
-    cost = (state.costs - state.extra).gather(0, choice[None])[0]
+    cost = state.costs.gather(0, choice[None])[0]
     return {
         "depth": depth.float(), "from_prior": planes >= 0, "cost": cost.float().nan_to_num(config.cost_truncation),
         "segments": state.segments, "planes": planes, "theta": state.theta, "seeds": state.seeds, "state": state,

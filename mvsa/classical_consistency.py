@@ -38,24 +38,10 @@ def seed_agreement(
     its image, and the source's depth at the nearest pixel is within ``rel_tol`` of ``z_s`` (relative,
     so any scale). Computed in float64.
     """
-    f64 = torch.float64
-    device = depth.device
-    valid = torch.isfinite(depth) & (depth > 0)
     if mask is not None:
-        valid &= mask
-    counts = torch.zeros(depth.shape, dtype=torch.int32, device=device)
-    if not bool(valid.any()) or src_depths.shape[0] == 0:
-        return counts
-    ref_depth = torch.where(valid, depth.to(f64), 0.0)[None]  # [1, h, w]
-    ref_pose = world_T_cam.to(device=device, dtype=f64)
-    for src_depth, K_s, pose_s in zip(src_depths.to(device=device, dtype=f64), src_K.to(device=device, dtype=f64),
-                                      src_world_T_cam.to(device=device, dtype=f64)):
-        uv, z = reproject_depth(ref_depth, K.to(device=device, dtype=f64), ref_pose, K_s, pose_s)  # [1, h, w, 2], [1, h, w]
-        clean = torch.where(torch.isfinite(src_depth) & (src_depth > 0), src_depth, 0.0)
-        measured, inside = sample_image(clean[None], uv, mode="nearest")  # [1, h, w]
-        agree = valid & (z[0] > 0) & inside[0] & (measured[0] > 0) & ((measured[0] - z[0]).abs() < rel_tol * z[0])
-        counts += agree.to(torch.int32)
-    return counts
+        depth = torch.where(mask, depth, torch.zeros_like(depth))
+    agree, _ = _votes(depth[None], K, world_T_cam, src_depths, src_K, src_world_T_cam, rel_tol, torch.float64)
+    return agree[0]
 
 
 def visibility_votes(
@@ -76,18 +62,23 @@ def visibility_votes(
     that view and says nothing about the point. Computed in float32 (a 3 % tolerance; K candidates x M sources
     reprojections per view).
     """
-    f64 = torch.float32
+    return _votes(depths, K, world_T_cam, src_depths, src_K, src_world_T_cam, rel_tol, torch.float32)
+
+
+def _votes(depths, K, world_T_cam, src_depths, src_K, src_world_T_cam, rel_tol: float, dtype: torch.dtype
+           ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(agree, against) [K, h, w] int32 of ``depths`` [K, h, w] against each source's depth, in ``dtype``."""
     device = depths.device
-    num, h, w = depths.shape
+    num = depths.shape[0]
     agree = torch.zeros(depths.shape, dtype=torch.int32, device=device)
     against = torch.zeros_like(agree)
     valid = torch.isfinite(depths) & (depths > 0)
     if not bool(valid.any()) or src_depths.shape[0] == 0:
         return agree, against
-    ref_depth = torch.where(valid, depths.to(f64), 0.0)  # [K, h, w]
-    K_ref, pose = K.to(device=device, dtype=f64), world_T_cam.to(device=device, dtype=f64)
-    for src_depth, K_s, pose_s in zip(src_depths.to(device=device, dtype=f64), src_K.to(device=device, dtype=f64),
-                                      src_world_T_cam.to(device=device, dtype=f64)):
+    ref_depth = torch.where(valid, depths.to(dtype), 0.0)  # [K, h, w]
+    K_ref, pose = K.to(device=device, dtype=dtype), world_T_cam.to(device=device, dtype=dtype)
+    for src_depth, K_s, pose_s in zip(src_depths.to(device=device, dtype=dtype), src_K.to(device=device, dtype=dtype),
+                                      src_world_T_cam.to(device=device, dtype=dtype)):
         uv, z = reproject_depth(ref_depth, K_ref, pose, K_s, pose_s)  # [K, h, w, 2], [K, h, w]
         clean = torch.where(torch.isfinite(src_depth) & (src_depth > 0), src_depth, 0.0)
         measured, inside = sample_image(clean[None].expand(num, -1, -1).contiguous(), uv, mode="nearest")  # [K, h, w]

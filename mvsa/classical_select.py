@@ -107,13 +107,11 @@ def source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torc
     return torch.where(valid[None], diff, torch.full_like(diff, float("inf")))
 
 
-def colour_cost(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch.Tensor, torch.Tensor, float],
-                depth: torch.Tensor, truncation: float, top_k: int, per_source: torch.Tensor | None = None
-                ) -> torch.Tensor:
-    """[h, w] photometric cost of a depth map: the mean of the ``top_k`` lowest :func:`source_costs` among the
-    sources that see the point (occluded sources are left out); NaN where none sees it, inf where the depth is
-    invalid. ``per_source``: those costs, if already computed."""
-    diff = source_costs(image, src_images, warp, depth, truncation) if per_source is None else per_source
+def colour_cost(per_source: torch.Tensor, truncation: float, top_k: int) -> torch.Tensor:
+    """[h, w] photometric cost of a depth map from its :func:`source_costs` ``per_source`` [M, h, w]: the mean of
+    the ``top_k`` lowest among the sources that see the point (occluded sources are left out); NaN where none
+    sees it, inf where the depth is invalid."""
+    diff = per_source
     valid = ~torch.isinf(diff[0])
     # a source that does not see the point says nothing about it: leave it out of the best top_k
     diff = torch.where(torch.isfinite(diff), diff, torch.full_like(diff, 2.0 * truncation))
@@ -127,19 +125,17 @@ def colour_cost(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch
 
 
 def segment_costs(per_source: torch.Tensor, segments: torch.Tensor, band: torch.Tensor, invalid_cost: float,
-                  keep_fraction: float = 0.5, min_seen: float = 0.5, num_segments: int | None = None) -> torch.Tensor:
+                  keep_fraction: float = 0.5, min_seen: float = 0.5) -> torch.Tensor:
     """[K, S] cost of each slot's depths over each segment's edge band, aggregated per source first.
 
     ``per_source`` [K, M, h, w] from :func:`source_costs`. Per slot, segment and source: the mean cost over the
     band pixels that source sees (a pixel without a depth in the slot counts as ``invalid_cost``); a source
     counts only if it sees at least ``min_seen`` of them; the segment's cost is the mean of the best
-    ``keep_fraction`` of the sources that count (at least one; none: ``invalid_cost``). ``num_segments``: S
-    (default: the largest id + 1). A per-pixel minimum
-    over sources (``colour_cost``) finds, for almost any plane, two sources where a uniform face stays on
-    itself; a wrong plane moves the outline in most sources at once, which only a per-source mean sees."""
+    ``keep_fraction`` of the sources that count (at least one; none: ``invalid_cost``). A per-pixel minimum over
+    sources (``colour_cost``) finds, for almost any plane, two sources where a uniform face stays on itself; a
+    wrong plane moves the outline in most sources at once, which only a per-source mean sees."""
     num_slots, num_src = per_source.shape[:2]
-    if num_segments is None:
-        num_segments = int(segments.max()) + 1 if segments.numel() and int(segments.max()) >= 0 else 0
+    num_segments = int(segments.max()) + 1 if segments.numel() and int(segments.max()) >= 0 else 0
     if num_segments == 0:
         return torch.zeros(num_slots, 0, dtype=per_source.dtype, device=per_source.device)
     counted = ((segments >= 0) & band).flatten()

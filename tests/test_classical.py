@@ -398,7 +398,7 @@ def test_segment_cost_sees_a_plane_that_most_sources_reject():
     per_source = torch.stack([right, wrong])  # [K=2, M, h, w]
     segments = torch.zeros(h, w, dtype=torch.long)
     band = torch.ones(h, w, dtype=torch.bool)
-    pixel = torch.stack([colour_cost(None, None, None, None, 0.08, 2, per_source=c) for c in per_source])
+    pixel = torch.stack([colour_cost(c, 0.08, 2) for c in per_source])
     assert float(pixel[1].mean()) < float(pixel[0].mean())  # what the per-pixel best-2 says
     seg = segment_costs(per_source, segments, band, invalid_cost=0.08, keep_fraction=0.5)  # [2, 1]
     assert float(seg[0, 0]) < 0.01 < 0.03 < float(seg[1, 0])  # best 4 of 7: two zeros and two ~0.07

@@ -48,7 +48,7 @@ class TwoStageClassical:
         self.loader = FrameLoader(capture, tuple(resolution_hw), FeatureCache(SWEEP_IMAGE_CACHE_BYTES), 1)
         self.sweeps: dict[int, object] = {}  # frame -> its sweep's MVSAPrediction, until its last completion
         self.sweep_depths: dict[int, torch.Tensor] = {}  # frame -> sweep depth [hs, ws] (0 = none)
-        self.geometric = getattr(self.config, "geometric_weight", 0.0) > 0
+        self.geometric = self.config.geometric_weight > 0
         # frames that are some reference's source: with the geometric check each is completed on its own first
         self.sourced = {s for r in references for s in frame_sources.get(r, [])} if self.geometric else set()
         self.first_completions: dict[int, torch.Tensor] = {}  # frame -> its own completion [hc, wc] (stage 2a)
