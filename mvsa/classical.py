@@ -15,8 +15,9 @@ edges with planar priors, in the spirit of ACMP's planar priors from confident p
    (:mod:`mvsa.classical_segments`): on a weakly textured face, the face;
 3. **planar prior**: per segment, RANSAC + least-squares planes of the confident depths in inverse
    depth (:mod:`mvsa.classical_planes`; up to ``planes_per_segment`` planes, each pixel taking the
-   plane of the geodesically nearest inlier of its segment). A planted wrong confident point is an
-   outlier of its face's plane and does not spread;
+   plane of the geodesically nearest inlier of its segment), and the segment's best horizontal and best
+   vertical plane (``oriented_planes``: "down" from the upright cameras, as the ground sweep). A planted wrong
+   confident point is an outlier of its face's plane and does not spread;
 4. **re-scoring** (:mod:`mvsa.classical_select`): each pixel chooses among its segment's planes,
    its neighbours' planes (all of them, each neighbour's first plane first) and the sweep's depth by a multi-view
    photometric cost aggregated over the segment's edge band (per source, then the best half of the sources)
@@ -125,6 +126,19 @@ class ClassicalConfig:
     320x240, tau of the completed depth, RANSAC seeds 0/1/2: room/none 62.0/-/61.3 % with 0, 63.2/66.9/62.7 %
     with 0.25; objects/none 42.8/41.2/40.8 vs 47.3/46.1/43.9 %; seed 0, even frames: room/low 60.0 vs 64.1,
     objects/low 57.2 vs 56.3, objects/full 72.6 vs 72.3 % (0.5 and 1 were no better on room/objects none)."""
+    oriented_planes: tuple[str, ...] = ("horizontal", "vertical")
+    """Per segment, also the best plane of each of these orientations (mvsa.classical.oriented_bases; the capture's
+    down direction from its upright cameras, mvsa.classical_ground.ground_normal) joins the candidates: floors, table
+    tops, roads and walls are horizontal or vertical (an Atlanta world), and a one- or two-number fit is not
+    tilted by noisy seeds the way a free plane is (seeds along a single conditioned edge leave a free plane's tilt
+    about it open). () = off. 16 views 320x240, all frames, tau of the completed depth, off -> on (with
+    ``free_plane_penalty`` 0.003): room none / low / full 72.9 / 73.1 / 76.5 -> 72.4 / 73.3 / 76.1, objects 49.9 /
+    58.1 / 75.9 -> 55.2 / 59.7 / 77.4, outdoor 14.1 / 21.7 / 38.3 -> 21.4 / 23.4 / 38.2 %; horizontal only: none
+    room 73.7, objects 56.8, outdoor 13.0 % (the facades need the vertical planes); +0.1-0.2 s/frame."""
+    free_plane_penalty: float = 0.003
+    """Added to the cost of a free (any-orientation) plane where oriented planes are fitted, so that ties go to the
+    horizontal and vertical ones. Same rows, none: 0 / 0.001 / 0.003 / 0.01: room 72.3 / 72.4 / 72.4 / 70.0,
+    objects 54.1 / 55.5 / 55.2 / 54.5, outdoor 19.3 / 20.5 / 21.4 / 21.8 %."""
     neighbour_planes: int = 6
     """Each segment also tries the first plane of up to this many adjacent segments."""
     cost_truncation: float = 0.08
@@ -191,6 +205,7 @@ class CompletionInputs:
     neighbour_K: torch.Tensor | None = None  # [M, 3, 3] at (hs, ws)
     neighbour_completed: torch.Tensor | None = None  # [M, hc, wc] the sources' own completed depths (None: no vote)
     neighbour_completed_K: torch.Tensor | None = None  # [M, 3, 3] at (hc, wc)
+    down: torch.Tensor | None = None  # [3] the capture's down direction in this camera's frame (None: no oriented planes)
 
 
 def _working_size(height: int, width: int, max_pixels: int) -> tuple[int, int]:
@@ -238,12 +253,34 @@ def near_edge(image: torch.Tensor, config: ClassicalConfig, band: int | None = N
     return F.max_pool2d(edge[None, None].float(), size, stride=1, padding=band)[0, 0] > 0
 
 
+def oriented_bases(down: torch.Tensor | None, kinds: tuple[str, ...]) -> list[torch.Tensor]:
+    """The [3, k] bases of ``mvsa.classical_planes.fit_planes`` for the plane orientations ``kinds`` ("horizontal":
+    normal = ``down``, the camera-frame down direction [3]; "vertical": normal orthogonal to it); [] without down."""
+    if down is None:
+        return []
+    down = (down / down.norm()).double()
+    helper = torch.zeros(3, dtype=torch.float64, device=down.device)
+    helper[int(down.abs().argmin())] = 1.0
+    e1 = torch.linalg.cross(down, helper)
+    e1 = e1 / e1.norm()
+    e2 = torch.linalg.cross(down, e1)
+    known = {"horizontal": down[:, None], "vertical": torch.stack((e1, e2), 1)}
+    unknown = set(kinds) - set(known)
+    if unknown:
+        raise PlaneSweepInputError(f"oriented_planes: unknown kind(s) {sorted(unknown)}; use 'horizontal', 'vertical'")
+    return [known[kind] for kind in kinds]
+
+
 def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor, confident: torch.Tensor,
-                 config: ClassicalConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                 config: ClassicalConfig, down: torch.Tensor | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Planes of the confident depths per segment: theta [P, 3] float64 and support [P] (P = rounds x segments,
     id = round * S + segment) and the plane id of every pixel from its geodesically nearest inlier ([h, w], -1 = none).
 
     ``rays`` [h, w, 3] (z = 1), ``segments`` [h, w] (-1 = none), ``depth`` [h, w], ``confident`` [h, w].
+    ``down`` [3]: the camera-frame down direction; with it, ``config.oriented_planes`` adds one round per kind
+    (after the ``planes_per_segment`` free rounds): each segment's best plane of that orientation, fitted on all its
+    points, a candidate of the selection that no pixel takes by propagation.
     """
     device = depth.device
     num_segments = int(segments.max()) + 1 if segments.numel() and int(segments.max()) >= 0 else 0
@@ -280,6 +317,11 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
         supports.append(torch.zeros(num_segments, dtype=torch.long, device=device))
     # one plane: the whole segment takes it; several: each pixel the plane of its geodesically nearest inlier
     rounds = torch.stack(supports) > 0  # [R, S]
+    for basis in oriented_bases(down, config.oriented_planes):  # candidates only: no pixel is assigned to them
+        fit = fit_planes(group, x, y, rho, num_segments, config.plane_threshold, config.hypotheses,
+                         config.min_plane_points, generator=generator, behind_weight=config.behind_weight, basis=basis)
+        thetas.append(fit.theta)
+        supports.append(fit.support)
     several = rounds.sum(0) > 1
     single = (segments >= 0) & ~several[segments.clamp_min(0)] & rounds[0][segments.clamp_min(0)]
     region = torch.where(several[segments.clamp_min(0)] & (segments >= 0), segments, torch.full_like(segments, -1))
@@ -347,7 +389,7 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
         agree = seed_agreement(inputs.sweep_depth, inputs.K, inputs.world_T_cam, inputs.neighbour_depths,
                                inputs.neighbour_K, inputs.src_world_T_cam, config.seed_rel_tol, mask=confident)
         confident &= agree >= config.seed_min_agree
-    theta, support, propagated = planar_prior(rays, segments, inputs.sweep_depth, confident, config)
+    theta, support, propagated = planar_prior(rays, segments, inputs.sweep_depth, confident, config, inputs.down)
     lo, hi = inputs.depth_range
 
     def plane_depth(planes: torch.Tensor) -> torch.Tensor:
@@ -356,7 +398,8 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
 
     slots = [propagated]  # plane id maps [h, w]; the sweep comes last
     if theta.shape[0]:
-        table = candidate_table(support > 0, segments, config.planes_per_segment, config.neighbour_planes)
+        rounds = theta.shape[0] // max(int(segments.max()) + 1, 1)
+        table = candidate_table(support > 0, segments, rounds, config.neighbour_planes)
         per_pixel = table[segments.clamp_min(0)]  # [h, w, C]
         per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))
         slots += list(per_pixel.permute(2, 0, 1))
@@ -375,6 +418,10 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     if config.segment_sources < 1.0:
         segment_cost = segment_costs(per_source, segments, cost_band, config.cost_truncation, config.segment_sources)
     extra = config.neighbour_penalty * foreign.to(costs.dtype)
+    if config.free_plane_penalty and config.oriented_planes and inputs.down is not None:
+        free = torch.stack([(planes >= 0) & (planes // num_segments < config.planes_per_segment) for planes in slots]
+                           + [torch.zeros_like(segments, dtype=torch.bool)])
+        extra = extra + config.free_plane_penalty * free.to(costs.dtype)
     return CompletionState(segments, confident, theta, torch.stack(slots), torch.stack(depths), costs,
                            segment_cost, extra, cost_band)
 
@@ -546,13 +593,18 @@ class Classical:
         completed, completed_K = _source_maps(src_completed_depths, "src_completed_depths", batch, num_src, src_K,
                                               (H, W), device)
 
+        # the capture's down direction in each reference camera (upright cameras; mvsa.classical_ground)
+        downs = [None] * batch
+        if cfg.oriented_planes:
+            down = ground_normal(torch.cat([ref_pose[:, None], src_pose], 1).flatten(0, 1))
+            downs = list(torch.einsum("bij,i->bj", ref_pose[:, :3, :3], down))
         kept_states = []
         depth_out, grids = [], {"depth_bhw": [], "cost_bhw": [], "from_prior_bhw": [], "segments_bhw": [], "seeds_bhw": []}
         for b in range(batch):
             lo, hi = (float(v.reshape(-1)[b if v.numel() > 1 else 0]) for v in swept.depth_ranges[0])
             inputs = CompletionInputs(refs_c[b], srcs_c[b], K_c[b], src_K_c[b], ref_pose[b], src_pose[b],
                                       sweep_depth[b], sweep_score[b], (lo, hi), fill_depth[b],
-                                      neighbours[b], neighbour_K[b], completed[b], completed_K[b])
+                                      neighbours[b], neighbour_K[b], completed[b], completed_K[b], downs[b])
             done = complete_depth(inputs, cfg, None if states is None else states[b])
             kept_states.append(done["state"])
             for key, name in (("depth", "depth_bhw"), ("cost", "cost_bhw"), ("from_prior", "from_prior_bhw"),

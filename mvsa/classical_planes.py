@@ -9,6 +9,11 @@ gives theta / 37 and the same inliers.
 RANSAC (``hypotheses`` random triplets per group, all groups at once) picks the plane with the most
 inliers; the inliers are then refitted by least squares (twice, re-selecting the inliers). Calling
 ``fit_planes`` again on the points that are not yet inliers gives a second plane per group, etc.
+
+A plane of known orientation class is a fit in fewer numbers: ``theta = n / c`` for the plane ``n . X = c``, so
+a horizontal plane (n = the camera-frame down direction) is ``theta = t * down`` (one number, one point per
+hypothesis) and a vertical one (n orthogonal to down) ``theta = E t`` with E the two directions orthogonal to
+down (two numbers, two points). ``fit_planes(basis=B)`` fits ``theta = B t`` for any such [3, k] basis.
 """
 
 from __future__ import annotations
@@ -36,13 +41,14 @@ def plane_inverse_depth(theta: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -
 
 
 def _solve(rows: torch.Tensor, weights: torch.Tensor, group: torch.Tensor, groups: int) -> torch.Tensor:
-    """Per group the least-squares theta of ``rows . theta = 1`` (rows [N, 3], weights [N]) -> [G, 3]."""
-    outer = (rows[:, :, None] * rows[:, None, :] * weights[:, None, None]).flatten(1)  # [N, 9]
-    A = torch.zeros(groups, 9, dtype=rows.dtype, device=rows.device).index_add_(0, group, outer).view(groups, 3, 3)
-    b = torch.zeros(groups, 3, dtype=rows.dtype, device=rows.device).index_add_(0, group, rows * weights[:, None])
+    """Per group the least-squares theta of ``rows . theta = 1`` (rows [N, k], weights [N]) -> [G, k]."""
+    k = rows.shape[1]
+    outer = (rows[:, :, None] * rows[:, None, :] * weights[:, None, None]).flatten(1)  # [N, k * k]
+    A = torch.zeros(groups, k * k, dtype=rows.dtype, device=rows.device).index_add_(0, group, outer).view(groups, k, k)
+    b = torch.zeros(groups, k, dtype=rows.dtype, device=rows.device).index_add_(0, group, rows * weights[:, None])
     # a tiny ridge keeps empty and degenerate groups solvable; their support is 0 and they are dropped
     scale = A.diagonal(dim1=-2, dim2=-1).sum(-1).clamp_min(1e-30)
-    A = A + (1e-9 * scale)[:, None, None] * torch.eye(3, dtype=rows.dtype, device=rows.device)
+    A = A + (1e-9 * scale)[:, None, None] * torch.eye(k, dtype=rows.dtype, device=rows.device)
     return torch.linalg.solve(A, b.unsqueeze(-1)).squeeze(-1)
 
 
@@ -59,8 +65,12 @@ def fit_planes(
     generator: torch.Generator | None = None,
     behind_weight: float = 0.0,
     behind_factor: float = 3.0,
+    basis: torch.Tensor | None = None,
 ) -> PlaneFit:
     """One RANSAC plane per group (see the module docstring); ``threshold`` is the relative residual.
+
+    ``basis`` [3, k] (k = 1 or 2; None = the identity, any plane): only planes ``theta = basis @ t``, i.e. of
+    the orientations that basis allows (module docstring); hypotheses then take k points.
 
     ``behind_weight``: a hypothesis also loses this many votes per point that lies clearly *behind* it
     (farther than the plane by more than ``behind_factor`` x ``threshold``): a visible face hides what is
@@ -70,19 +80,26 @@ def fit_planes(
     f64 = torch.float64
     x, y, rho = x.to(f64), y.to(f64), rho.to(f64)
     rows = torch.stack((x, y, torch.ones_like(x)), -1) / rho[:, None]  # [N, 3]: rows . theta = 1
+    basis = torch.eye(3, dtype=f64, device=device) if basis is None else basis.to(device=device, dtype=f64)
+    rows = rows @ basis  # [N, k]: rows . t = 1
+    k = basis.shape[1]
+    if len(x) == 0:  # no point in any group: no plane
+        empty = torch.zeros(groups, 3, dtype=f64, device=device)
+        return PlaneFit(theta=empty, support=torch.zeros(groups, dtype=torch.long, device=device),
+                        inlier=torch.zeros(0, dtype=torch.bool, device=device))
     count = torch.bincount(group, minlength=groups)  # [G]
     order = torch.argsort(group, stable=True)
     start = torch.cumsum(count, 0) - count  # [G] first point of each group in `order`
 
-    # hypotheses: 3 random points of the same group, [G, H, 3]
-    rand = torch.rand(groups, hypotheses, 3, generator=generator, dtype=f64, device="cpu").to(device)
+    # hypotheses: k random points of the same group, [G, H, k]
+    rand = torch.rand(groups, hypotheses, k, generator=generator, dtype=f64, device="cpu").to(device)
     pick = start[:, None, None] + (rand * count[:, None, None]).long().clamp_max((count - 1).clamp_min(0)[:, None, None])
     pick = order[pick.clamp(0, max(len(order) - 1, 0))]
-    M = rows[pick]  # [G, H, 3, 3]
+    M = rows[pick]  # [G, H, k, k]
     det = torch.linalg.det(M)
-    ok = det.abs() > 1e-12 * M.abs().amax((-1, -2)).pow(3).clamp_min(1e-300)
-    M = torch.where(ok[..., None, None], M, torch.eye(3, dtype=f64, device=device))
-    theta_h = torch.linalg.solve(M, torch.ones(*M.shape[:-1], dtype=f64, device=device))  # [G, H, 3]
+    ok = det.abs() > 1e-12 * M.abs().amax((-1, -2)).pow(k).clamp_min(1e-300)
+    M = torch.where(ok[..., None, None], M, torch.eye(k, dtype=f64, device=device))
+    theta_h = torch.linalg.solve(M, torch.ones(*M.shape[:-1], dtype=f64, device=device))  # [G, H, k]
 
     # score on at most max_scored points (a random subset), counted per group
     scored = torch.arange(len(x), device=device)
@@ -103,7 +120,7 @@ def fit_planes(
         residual = (rows * theta[group]).sum(-1) - 1.0
         inlier = residual.abs() < threshold
         theta = torch.where(
-            (torch.bincount(group[inlier], minlength=groups) >= 3)[:, None],
+            (torch.bincount(group[inlier], minlength=groups) >= k)[:, None],
             _solve(rows, inlier.to(f64), group, groups), theta,
         )
     residual = (rows * theta[group]).sum(-1) - 1.0
@@ -112,4 +129,4 @@ def fit_planes(
     support = torch.where(count >= min_points, support, torch.zeros_like(support))
     support = torch.where(support >= min_points, support, torch.zeros_like(support))
     inlier = inlier & (support[group] > 0)
-    return PlaneFit(theta=theta, support=support, inlier=inlier)
+    return PlaneFit(theta=theta @ basis.T, support=support, inlier=inlier)

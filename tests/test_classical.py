@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from mvsa.classical import Classical, ClassicalConfig, CompletionInputs, complete_depth, near_edge
+from mvsa.classical import Classical, ClassicalConfig, CompletionInputs, complete_depth, near_edge, oriented_bases
+from mvsa.classical_ground import ground_normal
 from mvsa.classical_planes import fit_planes
 from mvsa.geometry import look_at
-from mvsa.planesweep import PlaneSweepConfig
+from mvsa.planesweep import PlaneSweepConfig, PlaneSweepInputError
 from mvsa_splat.captures.synthetic.scenes import SceneBuilder
 from mvsa_splat.captures.synthetic.synth import Renderer, pinhole_K
 
@@ -51,13 +52,16 @@ def _views(mesh, eyes, target, scale=1.0):
     return K, out
 
 
-def _inputs(K, views, sweep_depth, sweep_score):
+def _inputs(K, views, sweep_depth, sweep_score, oriented=False):
     images = torch.from_numpy(np.stack([v[0] for v in views])).permute(0, 3, 1, 2).float() / 255.0
     poses = torch.from_numpy(np.stack([v[2] for v in views]))
     Kt = torch.from_numpy(K)
     depth = torch.from_numpy(views[0][1])
+    # oriented planes: the down direction the upright cameras give, in the reference camera (as Classical.predict)
+    down = poses[0, :3, :3].T @ ground_normal(poses) if oriented else None
     return CompletionInputs(images[0], images[1:], Kt, Kt.expand(len(views) - 1, 3, 3), poses[0], poses[1:],
-                            sweep_depth, sweep_score, (0.3 * float(depth[depth > 0].min()), 3 * float(depth.max())))
+                            sweep_depth, sweep_score, (0.3 * float(depth[depth > 0].min()), 3 * float(depth.max())),
+                            down=down)
 
 
 def _edge_sweep(image, truth, config, wrong_fraction=0.0, seed=0):
@@ -109,8 +113,71 @@ def test_ransac_free_space_prefers_the_plane_nothing_is_behind():
     assert int(free.support[0]) == 120 and not free.inlier[:180].any()
 
 
+def _line_on_plane(pose, normal_world, offset, start, direction, n, g):
+    """Camera-frame (x, y, rho) of ``n`` points along a 3-D line on the plane ``normal . X = offset`` (world),
+    with 1 % depth noise: what an edge-bound face's seeds are when a single edge of it is conditioned."""
+    t = torch.rand(n, generator=g, dtype=torch.float64) * 2.0
+    world = torch.tensor(start, dtype=torch.float64) + t[:, None] * torch.tensor(direction, dtype=torch.float64)
+    assert torch.allclose(world @ torch.tensor(normal_world, dtype=torch.float64), torch.full((n,), offset, dtype=torch.float64))
+    cam_T_world = torch.linalg.inv(torch.from_numpy(pose))
+    X = world @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
+    z = X[:, 2] * (1 + 0.01 * torch.randn(n, generator=g, dtype=torch.float64))
+    return X[:, 0] / X[:, 2], X[:, 1] / X[:, 2], 1.0 / z
+
+
+@pytest.mark.parametrize("kind", ["horizontal", "vertical"])
+def test_oriented_fit_recovers_a_face_seen_only_along_one_edge(kind):
+    """Seeds along one 3-D line leave a free plane's tilt about that line undetermined; the horizontal (floor)
+    or vertical (wall) plane through the line is unique."""
+    pose = look_at([0.3, -2.0, 1.5], [0.0, 1.0, 0.4])
+    g = torch.Generator().manual_seed(4)
+    if kind == "horizontal":  # the floor z = 0, seen along its edge with a wall
+        normal, offset, start, direction = [0.0, 0.0, 1.0], 0.0, [-1.0, 1.0, 0.0], [1.0, 0.0, 0.0]
+    else:  # the wall y = 1, seen along its edge with the floor
+        normal, offset, start, direction = [0.0, 1.0, 0.0], 1.0, [-1.0, 1.0, 0.0], [1.0, 0.0, 0.0]
+    x, y, rho = _line_on_plane(pose, normal, offset, start, direction, 200, g)
+    group = torch.zeros(len(x), dtype=torch.long)
+    down = torch.from_numpy(pose[:3, :3].T @ np.array([0.0, 0.0, -1.0]))  # world down in the camera frame
+    basis = oriented_bases(down, (kind,))[0]
+    fit = fit_planes(group, x, y, rho, 1, threshold=0.03, generator=torch.Generator().manual_seed(0), basis=basis)
+    free = fit_planes(group, x, y, rho, 1, threshold=0.03, generator=torch.Generator().manual_seed(0))
+    # the face's true inverse depth over a patch away from the seeded line
+    R, t = pose[:3, :3], pose[:3, 3]
+    n_cam = torch.from_numpy(R.T @ np.array(normal))
+    c_cam = offset - float(np.array(normal) @ t)
+    truth = n_cam / c_cam  # theta of the plane in the camera frame
+    gx, gy = torch.meshgrid(torch.linspace(-0.4, 0.4, 21, dtype=torch.float64),
+                            torch.linspace(-0.3, 0.3, 21, dtype=torch.float64), indexing="xy")
+    true_rho = truth[0] * gx + truth[1] * gy + truth[2]
+    on = true_rho > 0
+    def tau(theta):
+        r = theta[0] * gx + theta[1] * gy + theta[2]
+        ratio = torch.maximum(r / true_rho, true_rho / r.clamp_min(1e-12))
+        return float(((ratio < 1.03) & (r > 0))[on].float().mean())
+    assert int(fit.support[0]) > 150
+    assert abs(float(fit.theta[0] @ down) / float(fit.theta[0].norm()) - (1.0 if kind == "horizontal" else 0.0)) < 1e-9
+    assert tau(fit.theta[0]) > 0.95
+    assert tau(free.theta[0]) < 0.7  # the free plane through the same noisy line is tilted
+    # scale-free: x37 depths give theta / 37
+    scaled = fit_planes(group, x, y, rho / 37.0, 1, threshold=0.03, generator=torch.Generator().manual_seed(0), basis=basis)
+    np.testing.assert_allclose(scaled.theta[0].numpy(), fit.theta[0].numpy() / 37.0, rtol=1e-9)
+
+
+def test_oriented_bases_name_the_kinds():
+    down = torch.tensor([0.1, 0.9, -0.2], dtype=torch.float64)
+    horizontal, vertical = oriented_bases(down, ("horizontal", "vertical"))
+    unit = down / down.norm()
+    np.testing.assert_allclose(horizontal[:, 0].numpy(), unit.numpy(), atol=1e-12)
+    np.testing.assert_allclose((vertical.T @ vertical).numpy(), np.eye(2), atol=1e-12)
+    np.testing.assert_allclose((vertical.T @ unit).numpy(), 0.0, atol=1e-12)
+    assert oriented_bases(None, ("horizontal",)) == []
+    with pytest.raises(PlaneSweepInputError, match="slanted"):
+        oriented_bases(down, ("slanted",))
+
+
+@pytest.mark.parametrize("oriented", [False, True])
 @pytest.mark.parametrize("name", ["box", "room"])
-def test_textureless_faces_get_their_planes(name):
+def test_textureless_faces_get_their_planes(name, oriented):
     if name == "box":
         K, views = _views(_box_scene(), [[-1.2, -2.5, 1.6], [-0.5, -2.6, 1.7], [0.4, -2.5, 1.5], [1.1, -2.4, 1.7]],
                           [0.2, 1.0, 0.6])
@@ -121,7 +188,7 @@ def test_textureless_faces_get_their_planes(name):
     truth = torch.from_numpy(views[0][1]).double()
     image = torch.from_numpy(views[0][0]).permute(2, 0, 1).float() / 255.0
     depth, score, _ = _edge_sweep(image, truth, config)
-    out = complete_depth(_inputs(K, views, depth, score), config)
+    out = complete_depth(_inputs(K, views, depth, score, oriented), config)
     valid = truth > 0
     interior = valid & (score == 0)  # the faces between the edges: no usable sweep depth there
     assert interior.float().mean() > 0.5
@@ -130,7 +197,8 @@ def test_textureless_faces_get_their_planes(name):
     assert float(out["from_prior"][interior].float().mean()) > 0.9
 
 
-def test_planted_wrong_confident_points_do_not_spread():
+@pytest.mark.parametrize("oriented", [False, True])
+def test_planted_wrong_confident_points_do_not_spread(oriented):
     K, views = _views(_box_scene(), [[-1.2, -2.5, 1.6], [-0.5, -2.6, 1.7], [0.4, -2.5, 1.5], [1.1, -2.4, 1.7]],
                       [0.2, 1.0, 0.6])
     config = ClassicalConfig()
@@ -138,7 +206,7 @@ def test_planted_wrong_confident_points_do_not_spread():
     image = torch.from_numpy(views[0][0]).permute(2, 0, 1).float() / 255.0
     depth, score, planted = _edge_sweep(image, truth, config, wrong_fraction=0.25, seed=3)
     assert planted.sum() > 50
-    out = complete_depth(_inputs(K, views, depth, score), config)
+    out = complete_depth(_inputs(K, views, depth, score, oriented), config)
     valid = truth > 0
     assert _tau(out["depth"].double(), truth, valid & (score == 0)) > 0.9
     # most planted pixels themselves get the face's plane back instead of their wrong depth
@@ -154,8 +222,8 @@ def test_completion_scales_with_the_scene():
     config = ClassicalConfig()
     image = torch.from_numpy(views[0][0]).permute(2, 0, 1).float() / 255.0
     depth, score, _ = _edge_sweep(image, torch.from_numpy(views[0][1]).double(), config, wrong_fraction=0.1)
-    out = complete_depth(_inputs(K, views, depth, score), config)
-    out37 = complete_depth(_inputs(K, views37, depth * 37.0, score), config)
+    out = complete_depth(_inputs(K, views, depth, score, oriented=True), config)
+    out37 = complete_depth(_inputs(K, views37, depth * 37.0, score, oriented=True), config)
     ratio = out37["depth"].double() / out["depth"].double()
     assert float(((ratio - 37.0).abs() < 37.0 * 1e-4).float().mean()) > 0.99
     assert torch.equal(out37["from_prior"], out["from_prior"])
@@ -466,3 +534,10 @@ def test_the_sources_completions_vote_down_a_wrong_plane():
     assert _tau(voted["depth"].double(), truth, valid) >= _tau(plain["depth"].double(), truth, valid)
     off = complete_depth(inputs, ClassicalConfig(geometric_weight=0.0))
     assert torch.equal(off["depth"], plain["depth"])
+
+
+def test_plane_fit_without_points_gives_no_plane():
+    empty = torch.zeros(0, dtype=torch.float64)
+    for basis in (None, oriented_bases(torch.tensor([0.0, 1.0, 0.0]), ("vertical",))[0]):
+        fit = fit_planes(torch.zeros(0, dtype=torch.long), empty, empty, empty, 3, basis=basis)
+        assert fit.theta.shape == (3, 3) and int(fit.support.sum()) == 0 and fit.inlier.numel() == 0

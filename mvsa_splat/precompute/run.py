@@ -369,6 +369,8 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
     if estimator.kind == "classical":  # the selection's per-source segment cost and the span edge test change the maps
         cfg = estimator.model.config
         settings["classical_selection"] = [cfg.segment_sources, cfg.edge_span_threshold]
+        if cfg.oriented_planes:  # horizontal and vertical plane candidates
+            settings["classical_oriented"] = [list(cfg.oriented_planes), cfg.free_plane_penalty]
         if hasattr(estimator.model, "frame_kwargs") and cfg.geometric_weight > 0:  # the sources' completions vote
             settings["classical_geometric"] = [cfg.geometric_weight, cfg.geometric_rel_tol]
     return settings
