@@ -54,6 +54,16 @@ def test_model_resolution_options():
         model_resolution((640, 480), "640", None, keep_aspect=True)
 
 
+def test_weights_free_models_keep_the_captures_own_size():
+    from mvsa_splat.precompute.run import size_multiple
+
+    assert size_multiple("mvsa") == 32 and size_multiple("planesweep") == size_multiple("classical") == 8
+    assert model_resolution((320, 240), "320x240", None, True, size_multiple("classical")) == (240, 320)
+    assert model_resolution((320, 240), "320x240", None, True) == (224, 288)  # the network's stride: resampled
+    h, w = model_resolution((1920, 1080), "320x240", None, True, 8)
+    assert h % 8 == 0 and w % 8 == 0 and h * w <= 320 * 240 and abs(w / h - 16 / 9) < 0.02
+
+
 def test_default_budget_per_model():
     from types import SimpleNamespace
 
@@ -287,7 +297,9 @@ def test_index_records_settings_sources_ranges_and_conventions(room, room_run):
     output, _, _ = room_run
     index = json.loads((output / pio.INDEX_NAME).read_text())
     assert index["model"]["kind"] == "planesweep" and index["model"]["checkpoint"] is None
-    assert index["resolution"]["model_hw"] == [96, 128] and index["resolution"]["keep_aspect"] is True
+    # the plane sweep runs at the 160x120 capture's own size (weights-free: sides multiples of 8, no resampling)
+    assert index["resolution"]["model_hw"] == [120, 160] and index["resolution"]["keep_aspect"] is True
+    assert index["resolution"]["rule"].startswith("H a multiple of 8,")
     assert "OpenCV" in index["conventions"]["camera_frame"] and "facing the camera" in index["conventions"]["normal"]
     assert "capture units" in index["units"] and index["settings_hash"]
     assert index["run"]["finished"] is True
@@ -585,7 +597,7 @@ def test_run_reports_phases_and_empties_the_cache(room, room_run):
     table = phase_table(second.phases, second.seconds["total"])
     assert "predict" in table and "other (set-up, ...)" in table
     assert index["settings"]["precision"] == "fp32"  # no network: auto is fp32
-    assert index["settings"]["sweep_working_pixels"] == 96 * 128  # the model grid, below 160x120
+    assert index["settings"]["sweep_working_pixels"] == 120 * 160  # the model grid (the capture's own), at the 160x120 cap
     for summary in (first, second):  # every frame left the cache after its last use
         assert summary.cache["entries"] == 0 and summary.cache["bytes"] == 0
 

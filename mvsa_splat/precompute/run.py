@@ -12,10 +12,11 @@ and depth ranges of each frame, timings, and each frame's status. Under torchrun
 a contiguous block of frames and keeps its own shard index; rank 0 merges them at the end.
 
 Model resolution (``--keep-aspect``, the default): the budget is ``--max-pixels`` or the area of
-``--resolution``; the height is a multiple of 32, the width is the multiple of 32 nearest to
-height x (capture aspect), and the largest such size within the budget is used (640x480 budget:
-4:3 -> 640x480, 16:9 -> 736x416, 3:2 -> 672x448). ``--no-keep-aspect`` uses ``--resolution``
-as is (the official code squashes every image to 640x480).
+``--resolution``; the height is a multiple of 32 (8 for the weights-free models, whose sweep and planes
+need no network stride), the width is the multiple nearest to height x (capture aspect), and the
+largest such size within the budget is used (640x480 budget: 4:3 -> 640x480, 16:9 -> 736x416, 3:2 ->
+672x448). ``--no-keep-aspect`` uses ``--resolution`` as is (the official code squashes every image to
+640x480).
 """
 
 from __future__ import annotations
@@ -45,9 +46,18 @@ from mvsa_splat.precompute.preflight import (PrecomputeInputError, check_device,
 
 PIPELINE_VERSION = "mvsa-precompute/1"
 SIZE_MULTIPLE = 32
+WEIGHTS_FREE_MULTIPLE = 8
+"""The model sides' multiple for planesweep and classical. With 32 a 320x240 capture ran at 288x224 (resampled, 3.6 %
+off its aspect); at its own 320x240 classical's tau (16 views, all frames) rose on room / objects / outdoor none
+73.6 / 56.3 / 18.4 -> 80.2 / 57.6 / 19.4 % and low 73.5 / 60.1 / 21.4 -> 78.6 / 61.2 / 25.3 %."""
 DEFAULT_RESOLUTION = {"mvsa": "640x480", "planesweep": "320x240", "classical": "320x240"}
-ASPECT_RULE = ("H a multiple of 32, W the multiple of 32 nearest to H x capture aspect, the largest such "
+ASPECT_RULE = ("H a multiple of {m}, W the multiple of {m} nearest to H x capture aspect, the largest such "
                "size within the pixel budget")
+
+
+def size_multiple(model: str) -> int:
+    """The multiple of the model sides: the network's stride for mvsa, 8 for the weights-free models."""
+    return WEIGHTS_FREE_MULTIPLE if model in ("planesweep", "classical") else SIZE_MULTIPLE
 
 
 class SettingsChangedError(PrecomputeInputError):
@@ -78,8 +88,8 @@ class PrecomputeConfig:
     max_pixels: Optional[int] = None
     """Pixel budget of the model input (overrides the area of --resolution)."""
     keep_aspect: bool = True
-    """Keep the capture's aspect within the budget instead of squashing: H a multiple of 32, W the multiple of 32
-    nearest H x aspect, the largest such size within the budget (640x480 budget: 16:9 -> 736x416)."""
+    """Keep the capture's aspect within the budget instead of squashing: H a multiple of 32 (planesweep, classical:
+    8), W the multiple nearest H x aspect, the largest such size within the budget (640x480 budget: 16:9 -> 736x416)."""
     num_sources: int = 7
     """Source views per reference frame."""
     device: str = "cpu"
@@ -251,7 +261,7 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         check_output_writable(maps, [frames[i] for i in selected], rank)
         max_pixels = budget_pixels(config, frames[0])
         resolution_hw = model_resolution((frames[0].width, frames[0].height), budget_text(config), max_pixels,
-                                         config.keep_aspect)
+                                         config.keep_aspect, size_multiple(config.model))
         sources = select_all(poses, selected, config.num_sources)
         cache = FeatureCache(config.cache_mb * 2**20)
         device = dist_utils.rank_device(config.device, rank)
@@ -370,7 +380,7 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         cfg = estimator.model.config
         settings["classical_selection"] = [cfg.segment_sources, cfg.edge_span_threshold]
         if cfg.oriented_planes:  # horizontal and vertical plane candidates
-            settings["classical_oriented"] = [list(cfg.oriented_planes), cfg.free_plane_penalty]
+            settings["classical_oriented"] = [list(cfg.oriented_planes), cfg.free_plane_penalty, cfg.oriented_support_ratio]
         if hasattr(estimator.model, "frame_kwargs") and cfg.geometric_weight > 0:  # the sources' completions vote
             settings["classical_geometric"] = [cfg.geometric_weight, cfg.geometric_rel_tol]
     return settings
@@ -385,7 +395,7 @@ def _header(config: PrecomputeConfig, settings: dict, digest: str, estimator, ma
         "settings_hash": digest,
         "model": {"kind": estimator.kind, "checkpoint": estimator.checkpoint},
         "resolution": {"model_hw": settings["model_resolution_hw"], "budget": max_pixels or budget_text(config),
-                       "keep_aspect": config.keep_aspect, "rule": ASPECT_RULE if config.keep_aspect else "as given"},
+                       "keep_aspect": config.keep_aspect, "rule": ASPECT_RULE.format(m=size_multiple(config.model)) if config.keep_aspect else "as given"},
         "units": "capture units (the poses' units); multiply by the dataparser scale for nerfstudio",
         "conventions": CONVENTIONS,
         "layout": {kind: f"{kind}/<stem>{ext}" for kind, ext in pio.MAP_DIRS.items()},
