@@ -131,14 +131,22 @@ class ClassicalConfig:
     down direction from its upright cameras, mvsa.classical_ground.ground_normal) joins the candidates: floors, table
     tops, roads and walls are horizontal or vertical (an Atlanta world), and a one- or two-number fit is not
     tilted by noisy seeds the way a free plane is (seeds along a single conditioned edge leave a free plane's tilt
-    about it open). () = off. 16 views 320x240, all frames, tau of the completed depth, off -> on (with
-    ``free_plane_penalty`` 0.003): room none / low / full 72.9 / 73.1 / 76.5 -> 72.4 / 73.3 / 76.1, objects 49.9 /
-    58.1 / 75.9 -> 55.2 / 59.7 / 77.4, outdoor 14.1 / 21.7 / 38.3 -> 21.4 / 23.4 / 38.2 %; horizontal only: none
-    room 73.7, objects 56.8, outdoor 13.0 % (the facades need the vertical planes); +0.1-0.2 s/frame."""
-    free_plane_penalty: float = 0.003
+    about it open). () = off. 16 views 320x240 (at the capture's own size), all frames, tau of the completed depth,
+    off -> on: room none / low 77.0 / 74.2 -> 77.1 / 77.2, objects 54.8 / 59.5 -> 57.9 / 61.3, outdoor 16.8 / 22.2
+    -> 18.6 / 24.5 %; +0.1-0.2 s/frame. At 288x224 (before the weights-free size rule), with free_plane_penalty
+    0.003 and no support ratio: full texture room 76.5 -> 76.1, objects 75.9 -> 77.4, outdoor 38.3 -> 38.2 %;
+    horizontal only: none room 73.7, objects 56.8, outdoor 13.0 % (the facades need the vertical planes)."""
+    oriented_support_ratio: float = 0.8
+    """An oriented plane is a candidate only where it has at least this fraction of the first free plane's inliers
+    (the face is that orientation), else confident errors spread: at 288x224, none, 0 / 0.3 / 0.5 / 0.8: room 72.4
+    / 72.5 / 73.5 / 73.6, objects 55.2 / 54.3 / 55.4 / 56.3 (tau at c >= 0.5 66.5 / 81.0 / 80.8 / 80.7), outdoor
+    21.4 / 21.6 / 18.6 / 18.4 %."""
+    free_plane_penalty: float = 0.0
     """Added to the cost of a free (any-orientation) plane where oriented planes are fitted, so that ties go to the
-    horizontal and vertical ones. Same rows, none: 0 / 0.001 / 0.003 / 0.01: room 72.3 / 72.4 / 72.4 / 70.0,
-    objects 54.1 / 55.5 / 55.2 / 54.5, outdoor 19.3 / 20.5 / 21.4 / 21.8 %."""
+    horizontal and vertical ones. 0.003 gave room none / low 80.2 / 78.6 % (same rows as ``oriented_planes``) but
+    also let one oriented plane win over the two free ones of a segment that merged two walls of one colour
+    (tests/test_classical.py: tau 0.91 -> 0.64 there), also when not penalising that propagated slot (room 76.3 /
+    77.0 %)."""
     neighbour_planes: int = 6
     """Each segment also tries the first plane of up to this many adjacent segments."""
     cost_truncation: float = 0.08
@@ -320,8 +328,9 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
     for basis in oriented_bases(down, config.oriented_planes):  # candidates only: no pixel is assigned to them
         fit = fit_planes(group, x, y, rho, num_segments, config.plane_threshold, config.hypotheses,
                          config.min_plane_points, generator=generator, behind_weight=config.behind_weight, basis=basis)
+        enough = fit.support >= config.oriented_support_ratio * supports[0]
         thetas.append(fit.theta)
-        supports.append(fit.support)
+        supports.append(torch.where(enough, fit.support, torch.zeros_like(fit.support)))
     several = rounds.sum(0) > 1
     single = (segments >= 0) & ~several[segments.clamp_min(0)] & rounds[0][segments.clamp_min(0)]
     region = torch.where(several[segments.clamp_min(0)] & (segments >= 0), segments, torch.full_like(segments, -1))
@@ -418,7 +427,7 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     if config.segment_sources < 1.0:
         segment_cost = segment_costs(per_source, segments, cost_band, config.cost_truncation, config.segment_sources)
     extra = config.neighbour_penalty * foreign.to(costs.dtype)
-    if config.free_plane_penalty and config.oriented_planes and inputs.down is not None:
+    if config.free_plane_penalty and config.oriented_planes and inputs.down is not None and theta.shape[0]:
         free = torch.stack([(planes >= 0) & (planes // num_segments < config.planes_per_segment) for planes in slots]
                            + [torch.zeros_like(segments, dtype=torch.bool)])
         extra = extra + config.free_plane_penalty * free.to(costs.dtype)
