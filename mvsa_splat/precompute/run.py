@@ -47,9 +47,12 @@ from mvsa_splat.precompute.preflight import (PrecomputeInputError, check_device,
 PIPELINE_VERSION = "mvsa-precompute/1"
 SIZE_MULTIPLE = 32
 WEIGHTS_FREE_MULTIPLE = 8
-"""The model sides' multiple for planesweep and classical. With 32 a 320x240 capture ran at 288x224 (resampled, 3.6 %
-off its aspect); at its own 320x240 classical's tau (16 views, all frames) rose on room / objects / outdoor none
-73.6 / 56.3 / 18.4 -> 80.2 / 57.6 / 19.4 % and low 73.5 / 60.1 / 21.4 -> 78.6 / 61.2 / 25.3 %."""
+"""The model sides' multiple for planesweep and classical (no network stride). With 32 a 320x240 capture ran at 288x224
+(resampled, 3.6 % off its aspect); at its own 320x240 classical's tau (16 views, all frames, no oriented planes) rose
+on room / objects / outdoor none 72.9 / 49.9 / 14.1 -> 77.0 / 54.8 / 16.8 % and low 73.1 / 58.1 / 21.7 -> 74.2 /
+59.5 / 22.2 %. A 640x480 capture still runs at a 320x240 budget (now exactly 320x240; room none at 40 views, with
+oriented planes and free_plane_penalty 0.003: 78.3 % at 288x224, 77.6 % at 320x240, 75.7 % at 640x480 with
+--resolution 640x480)."""
 DEFAULT_RESOLUTION = {"mvsa": "640x480", "planesweep": "320x240", "classical": "320x240"}
 ASPECT_RULE = ("H a multiple of {m}, W the multiple of {m} nearest to H x capture aspect, the largest such "
                "size within the pixel budget")
