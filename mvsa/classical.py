@@ -36,163 +36,24 @@ of the inputs in plain PyTorch.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 
 from mvsa.camera import camera_rays, resize_intrinsics
+from mvsa.classical_config import ClassicalConfig
 from mvsa.classical_consistency import seed_agreement, visibility_votes
 from mvsa.classical_ground import ground_normal, ground_sweep
 from mvsa.classical_planes import fit_planes, plane_inverse_depth
 from mvsa.classical_select import candidate_table, colour_cost, depth_warp, segment_costs, select_depth, source_costs
 from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
 from mvsa.inputs import images_channels_first
-from mvsa.planesweep import PlaneSweep, PlaneSweepConfig, PlaneSweepInputError, _as_float_images
+from mvsa.planesweep import PlaneSweep, PlaneSweepInputError, _as_float_images
 from mvsa.prediction import MVSAPrediction
 
-__all__ = ["ClassicalConfig", "Classical", "complete_depth", "CompletionInputs", "CompletionState", "prepare_completion"]
-
-
-@dataclass
-class ClassicalConfig:
-    """Settings of the weights-free estimator (sweep, segments, planar prior, re-scoring)."""
-
-    sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(top_k=2))
-    """The plane sweep that gives the confident depths: matching on a 160x120 grid as ``--model planesweep``,
-    but the mean of the best 2 sources' NCC instead of 3. The edges that seed the planes are often seen by
-    only 2 of the sources (16-view synthetic orbits: 29 % of frame 10's pixels are seen by 3 of its 7 sources);
-    with 3 the third is an unseen source (-1) and the true depth cannot reach ``confident_score``, so the
-    winner is a depth where some other edge matches. Room/none 16 views 320x240, all 16 frames (tau of the
-    completed depth): 50.1 % with 3, 62.0 % with 2; objects/none 43.9 vs 42.8 % (noise of the plane fits)."""
-    ground_sweep: bool = True
-    """Also sweep planes parallel to the ground (mvsa.classical_ground; down from the cameras' x axes) and let
-    each pixel of the seeding sweep keep whichever of the two matched better: a road or floor seen at a grazing
-    angle only matches with the plane's own slant. 16 views 320x240, tau of the completed depth, mean of RANSAC
-    seeds 0/1/2 without -> with: room none 60.4 -> 63.3, low 68.1 -> 67.8, full 75.4 -> 75.3; objects none
-    41.7 -> 46.4, low 58.1 -> 58.3; seed 0: objects full 75.6 -> 75.7, outdoor none / low / full 18.1 / 19.7 /
-    35.7 -> 18.7 / 19.8 / 39.4 (outdoor's road within 3 %, full texture: 6-12 m 7.9 -> 23.4 %); +0.3-0.4 s/frame."""
-    ground_margin: float = 0.0
-    """The ground sweep's score must beat the fronto sweep's by this much (0.1: outdoor none / low / full, seed 0,
-    17.4 / 19.8 / 36.2 % vs 18.3 / 20.3 / 38.9 % with 0; taking it only where the fronto score is below
-    ``confident_score``: 3 seeds 16.7 / 21.4 / 37.8 vs 17.7 / 20.9 / 38.8 %)."""
-    fill_sweep: PlaneSweepConfig | None = field(default_factory=PlaneSweepConfig)
-    """A second sweep (default: ``--model planesweep``'s, best 3 sources) whose depth is the sweep's candidate in
-    the selection and the fallback where no plane is chosen (None: the seeding sweep's own depth). The best-2
-    mean finds more seeds but is noisier on texture: objects/full 16 views, even frames, tau 72.3 % with the
-    seeding sweep's depth, 75.6 % with this one; room/none 60.0 vs 59.6, objects/none 46.4 vs 47.8, room/low
-    64.1 vs 63.8 %; one more sweep per frame (+0.2-0.4 s on 2 cores at 320x240)."""
-    max_completion_pixels: int = 320 * 240
-    """Segments, planes and re-scoring run on a grid of at most this many pixels (aspect kept); the
-    planes are then evaluated at the input resolution."""
-    confident_score: float = 0.5
-    """Sweep pixels whose aggregated NCC reaches this seed the planes."""
-    edge_threshold: float = 0.012
-    """Neighbouring pixels whose colour (any channel, in [0, 1]) differs by this much are in different segments."""
-    edge_blur: float = 1.0
-    """Gaussian sigma (completion pixels) applied before comparing colours (faint texture, noise)."""
-    edge_span_threshold: float = 0.04
-    """... or whose unblurred colours differ by this much across the pair's span (the pixel before and the one
-    after; 0 = off). The blur spreads a step between two faces of similar colour (room/none: a brown wall and a
-    brown sofa 0.043 apart) over several pixels whose neighbour steps each stay below ``edge_threshold``, so the
-    faces merged into one segment that no plane fits; the span sees the whole step. 16 views 320x240, all frames,
-    tau of the completed depth (with ``segment_sources`` 0.5) off -> 0.03 -> 0.04: room none / low / full 64.3 /
-    69.0 / 76.1 -> 68.4 / 71.0 / 76.3 -> 68.7 / 71.4 / 76.5; objects 45.7 / 58.3 / 76.3 -> 43.6 / 58.5 / 75.7 ->
-    45.1 / 58.0 / 76.0; outdoor 15.6 / 19.1 / 39.4 -> 17.3 / 22.8 / 38.2 -> 15.3 / 22.6 / 39.3 %."""
-    seed_band: int = 2
-    """Only confident pixels within this many completion pixels of an image edge seed the planes: further
-    inside a weak face the sweep's window only sees the edge and copies its depth (foreground fattening).
-    Room/none 12 views 320x240, frames 0/4/8: pixels within 3 % with 1 px 58.6 %, with 2 px 49.0 % (best plane
-    per segment 61.0 vs 59.3 %), but with 1 px a planted wrong edge depth keeps its value on 45 % of its pixels
-    (29 % with 2 px; tests/test_classical.py), and 1 px is not measured on the other scenes yet."""
-    cost_band: int = 2
-    """The selection's segment cost is averaged over the pixels within this many completion pixels of an
-    image edge (where a wrong plane moves the face's outline off the face in the other views)."""
-    min_segment_fraction: float = 0.0004
-    """Segments smaller than this fraction of the completion grid get no plane (they keep the sweep)."""
-    plane_threshold: float = 0.01
-    """Relative inverse-depth residual of a plane inlier."""
-    planes_per_segment: int = 3
-    """Planes fitted per segment, one after the other on the remaining points."""
-    min_plane_points: int = 12
-    """A plane needs at least this many inliers ..."""
-    min_plane_fraction: float = 0.15
-    """... and, after the first plane of a segment, this fraction of the segment's confident points."""
-    hypotheses: int = 96
-    """RANSAC hypotheses per segment and plane."""
-    behind_weight: float = 0.25
-    """A RANSAC hypothesis loses this many votes per seed clearly behind it (free space: a face can have
-    foreground depths on its border, never depths behind it; mvsa.classical_planes.fit_planes). 16 views
-    320x240, tau of the completed depth, RANSAC seeds 0/1/2: room/none 62.0/-/61.3 % with 0, 63.2/66.9/62.7 %
-    with 0.25; objects/none 42.8/41.2/40.8 vs 47.3/46.1/43.9 %; seed 0, even frames: room/low 60.0 vs 64.1,
-    objects/low 57.2 vs 56.3, objects/full 72.6 vs 72.3 % (0.5 and 1 were no better on room/objects none)."""
-    oriented_planes: tuple[str, ...] = ("horizontal", "vertical")
-    """Per segment, also the best plane of each of these orientations (mvsa.classical.oriented_bases; the capture's
-    down direction from its upright cameras, mvsa.classical_ground.ground_normal) joins the candidates: floors, table
-    tops, roads and walls are horizontal or vertical (an Atlanta world), and a one- or two-number fit is not
-    tilted by noisy seeds the way a free plane is (seeds along a single conditioned edge leave a free plane's tilt
-    about it open). () = off. 16 views 320x240 (at the capture's own size), all frames, tau of the completed depth,
-    off -> on: room none / low 77.0 / 74.2 -> 77.1 / 77.2, objects 54.8 / 59.5 -> 57.9 / 61.3, outdoor 16.8 / 22.2
-    -> 18.6 / 24.5 %; +0.1-0.2 s/frame. At 288x224 (before the weights-free size rule), with free_plane_penalty
-    0.003 and no support ratio: full texture room 76.5 -> 76.1, objects 75.9 -> 77.4, outdoor 38.3 -> 38.2 %;
-    horizontal only: none room 73.7, objects 56.8, outdoor 13.0 % (the facades need the vertical planes)."""
-    oriented_support_ratio: float = 0.8
-    """An oriented plane is a candidate only where it has at least this fraction of the first free plane's inliers
-    (the face is that orientation), else confident errors spread: at 288x224, none, 0 / 0.3 / 0.5 / 0.8: room 72.4
-    / 72.5 / 73.5 / 73.6, objects 55.2 / 54.3 / 55.4 / 56.3 (tau at c >= 0.5 66.5 / 81.0 / 80.8 / 80.7), outdoor
-    21.4 / 21.6 / 18.6 / 18.4 %."""
-    free_plane_penalty: float = 0.0
-    """Added to the cost of a free (any-orientation) plane where oriented planes are fitted, so that ties go to the
-    horizontal and vertical ones. 0.003 gave room none / low 80.2 / 78.6 % (same rows as ``oriented_planes``) but
-    also let one oriented plane win over the two free ones of a segment that merged two walls of one colour
-    (tests/test_classical.py: tau 0.91 -> 0.64 there), also when not penalising that propagated slot (room 76.3 /
-    77.0 %)."""
-    neighbour_planes: int = 6
-    """Each segment also tries the first plane of up to this many adjacent segments."""
-    cost_truncation: float = 0.08
-    """Photometric cost: max-channel colour difference to a source, truncated here (in [0, 1] units)."""
-    cost_top_k: int = 2
-    """... averaged over the sources with the lowest cost (occluded sources are ignored)."""
-    segment_sources: float = 0.5
-    """The segment term of the selection: per source the mean cost over the segment's band, then the mean of this
-    fraction of the sources (the best ones; mvsa.classical_select.segment_costs); 1 = the band mean of the per-pixel
-    best-``cost_top_k`` cost instead, which almost any plane of a uniform face passes: room/none frame 8, the table
-    top's right plane 0.0004 and a wrong one 0.0000 that way, 0.012 vs 0.026 per source. 16 views 320x240, all
-    frames, tau of the completed depth 1 -> 0.5: room none / low / full 63.6 / 68.8 / 76.1 -> 64.3 / 69.0 / 76.1,
-    objects 44.9 / 58.5 / 76.3 -> 45.7 / 58.3 / 76.3, outdoor 16.6 / 19.2 / 39.4 -> 15.6 / 19.1 / 39.4 %; on
-    frames 0/4/8/12 of room/none 64.5 -> 68.6 % (0.3 and 0.7: within 1 point of 0.5 with the span test)."""
-    geometric_weight: float = 0.03
-    """With the sources' own completed depths (``predict(src_completed_depths=...)``, what ``mvsa_splat precompute``
-    passes), the segment term of each candidate also gets this weight times the share of the sources' votes that
-    see through it (mvsa.classical_consistency.visibility_votes; 0 = off; without them: no term). A wrong plane
-    that matches as well photometrically (an edge-bound face tilted about its best edge) is where the other views'
-    own completions found the face. 16 views 320x240, frames 1/5/9/13, tau of the completed depth with 0 / 0.01 /
-    0.03 / 0.1: room/none 73.3 / 74.7 / 79.5 / 76.3 %; 0 / 0.02 / 0.03 / 0.05: objects/none 51.8 / 54.2 / 54.2 /
-    54.3, room/low 78.0 / 78.3 / 78.2 / 77.9 %."""
-    geometric_rel_tol: float = 0.03
-    """... a source agrees with a depth within this fraction of it."""
-    cost_window: int = 3
-    """Window (completion pixels, odd) of the local part of the cost; the segment mean is the other part."""
-    sweep_penalty: float = 0.004
-    """Added to the sweep's cost: where planes and sweep match equally well (uniform faces) the plane wins."""
-    neighbour_penalty: float = 0.01
-    """Added to the cost of a neighbour's plane: a segment keeps its own plane unless another one is clearly better."""
-    seed: int = 0
-    """Seed of the RANSAC samples (the result is deterministic for a seed)."""
-    seed_min_agree: int = 1
-    """With the sources' own sweep depths (``predict(src_sweep_depths=...)``, the two-stage capture flow of
-    ``mvsa_splat precompute``), a confident pixel seeds the planes only where at least this many sources'
-    sweeps agree with its depth (mvsa.classical_consistency; 0 = no check). Without them: no check.
-    12 views 320x240, all frames, tau / abs-rel of the completed depth: room/none RANSAC seeds 0 and 1
-    53.6 / 22.5 % and 52.7 / 28.5 % without the check, 57.5 / 12.2 % and 55.5 / 12.4 % with 1 (seeds within 3 %
-    of the truth 48 -> 59 %); objects/none 42.2 -> 47.4 %; with 2: room 56.3, objects 40.3 % (too few seeds)."""
-    seed_rel_tol: float = 0.03
-    """... agreement = the source's sweep depth within this fraction of the seed's depth in that source
-    (same rows, 1 source: 0.015 gave room 55.5 / objects 43.1 %, 0.02 54.5 / 46.8 %; the sweep's own depth steps
-    and 1 % noise need the slack)."""
-    seed_upsample: str = "bilinear"
-    """How the sweep's depth and score reach the completion grid ("bilinear" or "nearest": same rows with the
-    check, room 55.9 vs 57.5 %, objects 47.9 vs 47.4 %, i.e. within the noise of the plane fits)."""
+__all__ = ["ClassicalConfig", "Classical", "complete_depth", "CompletionInputs", "CompletionState", "oriented_bases",
+           "prepare_completion"]
 
 
 @dataclass
@@ -326,7 +187,9 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
     # one plane: the whole segment takes it; several: each pixel the plane of its geodesically nearest inlier
     rounds = torch.stack(supports) > 0  # [R, S]
     for basis in oriented_bases(down, config.oriented_planes):  # candidates only: no pixel is assigned to them
-        fit = fit_planes(group, x, y, rho, num_segments, config.plane_threshold, config.hypotheses,
+        # one or two points make a hypothesis: a third of the free planes' hypotheses find an all-inlier sample
+        # as surely (1 - 0.5^2 per pair of a half-inlier segment, 32 tries: miss 1e-4)
+        fit = fit_planes(group, x, y, rho, num_segments, config.plane_threshold, max(1, config.hypotheses // 3),
                          config.min_plane_points, generator=generator, behind_weight=config.behind_weight, basis=basis)
         enough = fit.support >= config.oriented_support_ratio * supports[0]
         thetas.append(fit.theta)

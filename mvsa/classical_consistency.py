@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from mvsa.geometry import reproject_depth, sample_image
+from mvsa.camera import camera_rays
+from mvsa.geometry import sample_image
 
 __all__ = ["seed_agreement", "visibility_votes"]
 
@@ -76,10 +77,19 @@ def _votes(depths, K, world_T_cam, src_depths, src_K, src_world_T_cam, rel_tol: 
     if not bool(valid.any()) or src_depths.shape[0] == 0:
         return agree, against
     ref_depth = torch.where(valid, depths.to(dtype), 0.0)  # [K, h, w]
-    K_ref, pose = K.to(device=device, dtype=dtype), world_T_cam.to(device=device, dtype=dtype)
-    for src_depth, K_s, pose_s in zip(src_depths.to(device=device, dtype=dtype), src_K.to(device=device, dtype=dtype),
-                                      src_world_T_cam.to(device=device, dtype=dtype)):
-        uv, z = reproject_depth(ref_depth, K_ref, pose, K_s, pose_s)  # [K, h, w, 2], [K, h, w]
+    h, w = depths.shape[-2:]
+    rays = camera_rays(K.to(device=device, dtype=torch.float64), h, w)  # [h, w, 3], z = 1
+    for src_depth, K_s, pose_s in zip(src_depths.to(device=device, dtype=dtype), src_K.to(device=device),
+                                      src_world_T_cam.to(device=device)):
+        # a point at depth d on a pixel's ray lands at K_s (d R r + t) in the source: per pixel d * A + b, the
+        # same for every candidate (computed once per source, in float64, then cast)
+        src_T_ref = torch.linalg.inv(pose_s.double()) @ world_T_cam.to(device=device, dtype=torch.float64)
+        KR = K_s.double() @ src_T_ref[:3, :3]
+        A = (rays @ KR.T).to(dtype)  # [h, w, 3]
+        b = (K_s.double() @ src_T_ref[:3, 3]).to(dtype)  # [3]
+        homog = ref_depth[..., None] * A + b  # [K, h, w, 3]
+        z = homog[..., 2]
+        uv = homog[..., :2] / torch.where(z.abs() > 1e-12, z, torch.ones_like(z))[..., None]
         clean = torch.where(torch.isfinite(src_depth) & (src_depth > 0), src_depth, 0.0)
         measured, inside = sample_image(clean[None].expand(num, -1, -1).contiguous(), uv, mode="nearest")  # [K, h, w]
         usable = valid & (z > 0) & inside & (measured > 0)
