@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-from mvsa.camera import camera_rays
+from mvsa.classical_select import depth_warp
 from mvsa.geometry import sample_image
 
 __all__ = ["seed_agreement", "visibility_votes"]
@@ -35,7 +35,7 @@ def seed_agreement(
     """Per reference pixel the number of sources that agree with its depth, ``[h, w]`` int32.
 
     The pixel is lifted with its depth, moved into each source camera (depth ``z_s``) and projected
-    (:func:`mvsa.geometry.reproject_depth`); the source agrees when the point is in front of it, inside
+    (:func:`mvsa.classical_select.depth_warp`); the source agrees when the point is in front of it, inside
     its image, and the source's depth at the nearest pixel is within ``rel_tol`` of ``z_s`` (relative,
     so any scale). Computed in float64.
     """
@@ -78,16 +78,12 @@ def _votes(depths, K, world_T_cam, src_depths, src_K, src_world_T_cam, rel_tol: 
         return agree, against
     ref_depth = torch.where(valid, depths.to(dtype), 0.0)  # [K, h, w]
     h, w = depths.shape[-2:]
-    rays = camera_rays(K.to(device=device, dtype=torch.float64), h, w)  # [h, w, 3], z = 1
-    for src_depth, K_s, pose_s in zip(src_depths.to(device=device, dtype=dtype), src_K.to(device=device),
-                                      src_world_T_cam.to(device=device)):
-        # a point at depth d on a pixel's ray lands at K_s (d R r + t) in the source: per pixel d * A + b, the
-        # same for every candidate (computed once per source, in float64, then cast)
-        src_T_ref = torch.linalg.inv(pose_s.double()) @ world_T_cam.to(device=device, dtype=torch.float64)
-        KR = K_s.double() @ src_T_ref[:3, :3]
-        A = (rays @ KR.T).to(dtype)  # [h, w, 3]
-        b = (K_s.double() @ src_T_ref[:3, 3]).to(dtype)  # [3]
-        homog = ref_depth[..., None] * A + b  # [K, h, w, 3]
+    # a point at depth d on a pixel's ray lands at d * A + b in each source (homogeneous pixels), the same A, b
+    # for every candidate
+    A, b, _ = depth_warp(K.to(device), src_K.to(device), world_T_cam.to(device), src_world_T_cam.to(device), h, w,
+                         1.0, dtype)  # [M, h, w, 3], [M, 3]
+    for src_depth, A_s, b_s in zip(src_depths.to(device=device, dtype=dtype), A, b):
+        homog = ref_depth[..., None] * A_s + b_s  # [K, h, w, 3]
         z = homog[..., 2]
         uv = homog[..., :2] / torch.where(z.abs() > 1e-12, z, torch.ones_like(z))[..., None]
         clean = torch.where(torch.isfinite(src_depth) & (src_depth > 0), src_depth, 0.0)

@@ -76,18 +76,19 @@ def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int,
 
 
 def depth_warp(K: torch.Tensor, src_K: torch.Tensor, world_T_cam: torch.Tensor, src_world_T_cam: torch.Tensor,
-               height: int, width: int, unit: float) -> tuple[torch.Tensor, torch.Tensor, float]:
+               height: int, width: int, unit: float, dtype: torch.dtype = torch.float32
+               ) -> tuple[torch.Tensor, torch.Tensor, float]:
     """The depth-independent parts of reference-to-source warping, computed once per view:
     ``p_src ~ (depth / unit) * A + b / unit`` (homogeneous +0.5 source pixels; A [M, h, w, 3], b / unit [M, 3],
-    float32). Dividing by a scene ``unit`` (e.g. the median depth) keeps float32 warps identical for a
-    scene x37, so ties break the same way at any scale."""
+    computed in float64 and returned in ``dtype``). Dividing by a scene ``unit`` (e.g. the median depth) keeps
+    float32 warps identical for a scene x37, so ties break the same way at any scale."""
     f64 = torch.float64
     src_T_ref = torch.linalg.inv(src_world_T_cam.to(f64)) @ world_T_cam.to(f64)[None]  # [M, 4, 4]
     rays = camera_rays(K.to(f64), height, width)  # [h, w, 3], z = 1
     KR = src_K.to(f64) @ src_T_ref[:, :3, :3]  # [M, 3, 3]
     A = torch.einsum("mij,hwj->mhwi", KR, rays)
     b = (src_K.to(f64) @ src_T_ref[:, :3, 3:])[..., 0] / unit
-    return A.float(), b.float(), unit
+    return A.to(dtype), b.to(dtype), unit
 
 
 def source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch.Tensor, torch.Tensor, float],
