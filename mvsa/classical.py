@@ -268,10 +268,10 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
         depth = _plane_depth(theta, planes, rays)
         return torch.where((depth > 0.5 * lo) & (depth < 2.0 * hi), depth, torch.zeros_like(depth))
 
+    num_segments = max(int(segments.max()) + 1, 1)
     slots = [propagated]  # plane id maps [h, w]; the sweep comes last
     if theta.shape[0]:
-        rounds = theta.shape[0] // max(int(segments.max()) + 1, 1)
-        table = candidate_table(support > 0, segments, rounds, config.neighbour_planes)
+        table = candidate_table(support > 0, segments, theta.shape[0] // num_segments, config.neighbour_planes)
         per_pixel = table[segments.clamp_min(0)]  # [h, w, C]
         per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))
         slots += list(per_pixel.permute(2, 0, 1))
@@ -282,7 +282,6 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     per_source = torch.stack([source_costs(inputs.image, inputs.src_images, warp, depth, config.cost_truncation)
                               for depth in depths])  # [K, M, h, w]
     costs = torch.stack([colour_cost(cost, config.cost_truncation, config.cost_top_k) for cost in per_source])  # [K, h, w]
-    num_segments = max(int(segments.max()) + 1, 1)
     foreign = torch.stack([(planes >= 0) & (planes % num_segments != segments) for planes in slots]
                           + [torch.zeros_like(segments, dtype=torch.bool)])
     cost_band = band if config.cost_band == config.seed_band else near_edge(inputs.image, config, config.cost_band)
@@ -290,10 +289,6 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     if config.segment_sources < 1.0:
         segment_cost = segment_costs(per_source, segments, cost_band, config.cost_truncation, config.segment_sources)
     extra = config.neighbour_penalty * foreign.to(costs.dtype)
-    if config.free_plane_penalty and config.oriented_planes and inputs.down is not None and theta.shape[0]:
-        free = torch.stack([(planes >= 0) & (planes // num_segments < config.planes_per_segment) for planes in slots]
-                           + [torch.zeros_like(segments, dtype=torch.bool)])
-        extra = extra + config.free_plane_penalty * free.to(costs.dtype)
     return CompletionState(segments, confident, theta, torch.stack(slots), torch.stack(depths), costs,
                            segment_cost, extra, cost_band)
 

@@ -92,20 +92,18 @@ class ClassicalConfig:
     tilted by noisy seeds the way a free plane is (seeds along a single conditioned edge leave a free plane's tilt
     about it open). () = off. 16 views 320x240 (at the capture's own size), all frames, tau of the completed depth,
     off -> on: room none / low 77.0 / 74.2 -> 77.1 / 77.2, objects 54.8 / 59.5 -> 57.9 / 61.3, outdoor 16.8 / 22.2
-    -> 18.6 / 24.5 %; +0.1-0.2 s/frame. At 288x224 (before the weights-free size rule), with free_plane_penalty
-    0.003 and no support ratio: full texture room 76.5 -> 76.1, objects 75.9 -> 77.4, outdoor 38.3 -> 38.2 %;
-    horizontal only: none room 73.7, objects 56.8, outdoor 13.0 % (the facades need the vertical planes)."""
+    -> 18.6 / 24.5 %; +0.1-0.2 s/frame. At 288x224 (before the weights-free size rule), with a 0.003 penalty on the
+    free planes and no support ratio: full texture room 76.5 -> 76.1, objects 75.9 -> 77.4, outdoor 38.3 -> 38.2 %;
+    horizontal only: none room 73.7, objects 56.8, outdoor 13.0 % (the facades need the vertical planes). Tried and
+    removed: that penalty on the free planes (ties to the oriented ones) gave room none / low 80.2 / 78.6 % on the
+    rows above, but let one vertical plane beat the two free planes of a segment that merged two walls of one
+    colour (tests/test_classical.py: tau 0.91 -> 0.64), also when sparing that segment's propagated slot (room
+    76.3 / 77.0 %)."""
     oriented_support_ratio: float = 0.8
     """An oriented plane is a candidate only where it has at least this fraction of the first free plane's inliers
     (the face is that orientation), else confident errors spread: at 288x224, none, 0 / 0.3 / 0.5 / 0.8: room 72.4
     / 72.5 / 73.5 / 73.6, objects 55.2 / 54.3 / 55.4 / 56.3 (tau at c >= 0.5 66.5 / 81.0 / 80.8 / 80.7), outdoor
     21.4 / 21.6 / 18.6 / 18.4 %."""
-    free_plane_penalty: float = 0.0
-    """Added to the cost of a free (any-orientation) plane where oriented planes are fitted, so that ties go to the
-    horizontal and vertical ones. 0.003 gave room none / low 80.2 / 78.6 % (same rows as ``oriented_planes``) but
-    also let one oriented plane win over the two free ones of a segment that merged two walls of one colour
-    (tests/test_classical.py: tau 0.91 -> 0.64 there), also when not penalising that propagated slot (room 76.3 /
-    77.0 %)."""
     neighbour_planes: int = 6
     """Each segment also tries the first plane of up to this many adjacent segments."""
     cost_truncation: float = 0.08

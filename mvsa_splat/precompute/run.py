@@ -51,7 +51,7 @@ WEIGHTS_FREE_MULTIPLE = 8
 (resampled, 3.6 % off its aspect); at its own 320x240 classical's tau (16 views, all frames, no oriented planes) rose
 on room / objects / outdoor none 72.9 / 49.9 / 14.1 -> 77.0 / 54.8 / 16.8 % and low 73.1 / 58.1 / 21.7 -> 74.2 /
 59.5 / 22.2 %. A 640x480 capture still runs at a 320x240 budget (now exactly 320x240; room none at 40 views, with
-oriented planes and free_plane_penalty 0.003: 78.3 % at 288x224, 77.6 % at 320x240, 75.7 % at 640x480 with
+oriented planes and a 0.003 free-plane penalty: 78.3 % at 288x224, 77.6 % at 320x240, 75.7 % at 640x480 with
 --resolution 640x480)."""
 DEFAULT_RESOLUTION = {"mvsa": "640x480", "planesweep": "320x240", "classical": "320x240"}
 ASPECT_RULE = ("H a multiple of {m}, W the multiple of {m} nearest to H x capture aspect, the largest such "
@@ -383,7 +383,7 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         cfg = estimator.model.config
         settings["classical_selection"] = [cfg.segment_sources, cfg.edge_span_threshold]
         if cfg.oriented_planes:  # horizontal and vertical plane candidates
-            settings["classical_oriented"] = [list(cfg.oriented_planes), cfg.free_plane_penalty, cfg.oriented_support_ratio]
+            settings["classical_oriented"] = [list(cfg.oriented_planes), cfg.oriented_support_ratio]
         if hasattr(estimator.model, "frame_kwargs") and cfg.geometric_weight > 0:  # the sources' completions vote
             settings["classical_geometric"] = [cfg.geometric_weight, cfg.geometric_rel_tol]
     return settings
