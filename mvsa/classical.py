@@ -16,7 +16,9 @@ edges with planar priors, in the spirit of ACMP's planar priors from confident p
 3. **planar prior**: per segment, RANSAC + least-squares planes of the confident depths in inverse
    depth (:mod:`mvsa.classical_planes`; up to ``planes_per_segment`` planes, each pixel taking the
    plane of the geodesically nearest inlier of its segment), and the segment's best horizontal and best
-   vertical plane (``oriented_planes``: "down" from the upright cameras, as the ground sweep). A planted wrong
+   vertical plane (``oriented_planes``: "down" from the upright cameras, as the ground sweep), and the horizontal
+   plane through its longest contact line with a neighbour's plane (``contact_planes``, :mod:`mvsa.classical_contacts`:
+   a floor through a wall's bottom line, which a sideways camera cannot measure itself). A planted wrong
    confident point is an outlier of its face's plane and does not spread;
 4. **re-scoring** (:mod:`mvsa.classical_select`): each pixel chooses among its segment's planes,
    its neighbours' planes (all of them, each neighbour's first plane first) and the sweep's depth by a multi-view
@@ -44,8 +46,9 @@ import torch.nn.functional as F
 from mvsa.camera import camera_rays, resize_intrinsics
 from mvsa.classical_config import ClassicalConfig
 from mvsa.classical_consistency import seed_agreement, visibility_votes
+from mvsa.classical_contacts import contact_planes
 from mvsa.classical_ground import ground_normal, ground_sweep
-from mvsa.classical_planes import fit_planes, plane_inverse_depth
+from mvsa.classical_planes import fit_planes, oriented_bases, plane_inverse_depth
 from mvsa.classical_select import candidate_table, colour_cost, depth_warp, segment_costs, select_depth, source_costs
 from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
 from mvsa.inputs import images_channels_first
@@ -122,24 +125,6 @@ def near_edge(image: torch.Tensor, config: ClassicalConfig, band: int | None = N
     return F.max_pool2d(edge[None, None].float(), size, stride=1, padding=band)[0, 0] > 0
 
 
-def oriented_bases(down: torch.Tensor | None, kinds: tuple[str, ...]) -> list[torch.Tensor]:
-    """The [3, k] bases of ``mvsa.classical_planes.fit_planes`` for the plane orientations ``kinds`` ("horizontal":
-    normal = ``down``, the camera-frame down direction [3]; "vertical": normal orthogonal to it); [] without down."""
-    if down is None:
-        return []
-    down = (down / down.norm()).double()
-    helper = torch.zeros(3, dtype=torch.float64, device=down.device)
-    helper[int(down.abs().argmin())] = 1.0
-    e1 = torch.linalg.cross(down, helper)
-    e1 = e1 / e1.norm()
-    e2 = torch.linalg.cross(down, e1)
-    known = {"horizontal": down[:, None], "vertical": torch.stack((e1, e2), 1)}
-    unknown = set(kinds) - set(known)
-    if unknown:
-        raise PlaneSweepInputError(f"oriented_planes: unknown kind(s) {sorted(unknown)}; use 'horizontal', 'vertical'")
-    return [known[kind] for kind in kinds]
-
-
 def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor, confident: torch.Tensor,
                  config: ClassicalConfig, down: torch.Tensor | None = None
                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -149,7 +134,9 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
     ``rays`` [h, w, 3] (z = 1), ``segments`` [h, w] (-1 = none), ``depth`` [h, w], ``confident`` [h, w].
     ``down`` [3]: the camera-frame down direction; with it, ``config.oriented_planes`` adds one round per kind
     (after the ``planes_per_segment`` free rounds): each segment's best plane of that orientation, fitted on all its
-    points, a candidate of the selection that no pixel takes by propagation.
+    points, a candidate of the selection that no pixel takes by propagation; ``config.contact_planes`` then one round
+    per kind of the planes through each segment's contact lines with its neighbours' propagated planes
+    (mvsa.classical_contacts), candidates too.
     """
     device = depth.device
     num_segments = int(segments.max()) + 1 if segments.numel() and int(segments.max()) >= 0 else 0
@@ -199,7 +186,15 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
     region = torch.where(several[segments.clamp_min(0)] & (segments >= 0), segments, torch.full_like(segments, -1))
     planes = propagate_labels(torch.where(region >= 0, seeds, torch.full_like(seeds, -1)), region)
     planes = torch.where(single, segments, torch.where(region >= 0, planes, torch.full_like(planes, -1)))
-    return torch.cat(thetas), torch.cat(supports), torch.where(segments >= 0, planes, torch.full_like(planes, -1))
+    planes = torch.where(segments >= 0, planes, torch.full_like(planes, -1))
+    if config.contact_planes:  # candidates only, after the oriented rounds (mvsa.classical_contacts)
+        free = torch.cat(thetas[:config.planes_per_segment])
+        for theta, support in contact_planes(rays, segments, planes, free, oriented_bases(down, config.contact_planes),
+                                             config.contact_threshold, config.min_contact_points,
+                                             max(1, config.hypotheses // 3), generator):
+            thetas.append(theta)
+            supports.append(support)
+    return torch.cat(thetas), torch.cat(supports), planes
 
 
 def _plane_depth(theta: torch.Tensor, planes: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
@@ -271,7 +266,10 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     num_segments = max(int(segments.max()) + 1, 1)
     slots = [propagated]  # plane id maps [h, w]; the sweep comes last
     if theta.shape[0]:
-        table = candidate_table(support > 0, segments, theta.shape[0] // num_segments, config.neighbour_planes)
+        rounds = theta.shape[0] // num_segments
+        # a neighbour's contact planes pass through the lines where *it* meets its own neighbours: not offered
+        contacts = len(oriented_bases(inputs.down, config.contact_planes))
+        table = candidate_table(support > 0, segments, rounds, config.neighbour_planes, shared_rounds=rounds - contacts)
         per_pixel = table[segments.clamp_min(0)]  # [h, w, C]
         per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))
         slots += list(per_pixel.permute(2, 0, 1))

@@ -104,6 +104,22 @@ class ClassicalConfig:
     (the face is that orientation), else confident errors spread: at 288x224, none, 0 / 0.3 / 0.5 / 0.8: room 72.4
     / 72.5 / 73.5 / 73.6, objects 55.2 / 54.3 / 55.4 / 56.3 (tau at c >= 0.5 66.5 / 81.0 / 80.8 / 80.7), outdoor
     21.4 / 21.6 / 18.6 / 18.4 %."""
+    contact_planes: tuple[str, ...] = ("horizontal",)
+    """Per segment and orientation, one more candidate: the plane of that orientation through the segment's longest
+    consistent contact line with a neighbour's plane (mvsa.classical_contacts; () = off): a floor whose line with a
+    wall runs along the epipolar lines has no seed of its own there. 40 views 640x480, tau of the completed depth,
+    off -> on: room none / low 77.2 / 79.1 -> 80.5 / 81.5 (abs-rel 5.8 / 4.3 -> 4.5 / 3.6 %), objects 53.8 / 59.5
+    -> 53.8 / 59.6, outdoor 15.8 / 28.1 -> 14.5 / 25.5 %; at c >= 0.5 room 90.6 / 89.9 -> 91.8 / 91.6, objects
+    73.7 / 80.4 -> 68.7 / 79.3, outdoor 27.9 / 56.5 -> 20.9 / 47.9 %: outdoors the road takes a horizontal plane
+    through the bottom of the cars, which float 0.2 m above it, in every view alike. ("horizontal", "vertical"), 16
+    views 320x240: room none / low 81.6 / 78.1 vs 82.5 / 79.1 %, and the planted-wrong-points test's back wall
+    takes a vertical plane through a wrong line (tau 0.93 -> 0.57)."""
+    contact_threshold: float = 0.03
+    """Relative inverse-depth residual of a contact line's points to its plane: they lie between the two faces'
+    pixel centres, up to a pixel off the true line (at 96x72 and 3 m, a pixel is 2.7 % of a floor's depth)."""
+    min_contact_points: int = 8
+    """... a contact line needs this many boundary pixels on the fitted plane (they are points of the neighbour's
+    plane, not noisy seeds, so fewer than ``min_plane_points`` do)."""
     neighbour_planes: int = 6
     """Each segment also tries the first plane of up to this many adjacent segments."""
     cost_truncation: float = 0.08

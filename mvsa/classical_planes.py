@@ -22,7 +22,9 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ["PlaneFit", "fit_planes", "plane_inverse_depth"]
+from mvsa.planesweep import PlaneSweepInputError
+
+__all__ = ["PlaneFit", "fit_planes", "oriented_bases", "plane_inverse_depth"]
 
 
 @dataclass
@@ -130,3 +132,21 @@ def fit_planes(
     support = torch.where(support >= min_points, support, torch.zeros_like(support))
     inlier = inlier & (support[group] > 0)
     return PlaneFit(theta=theta @ basis.T, support=support, inlier=inlier)
+
+
+def oriented_bases(down: torch.Tensor | None, kinds: tuple[str, ...]) -> list[torch.Tensor]:
+    """The [3, k] bases of ``mvsa.classical_planes.fit_planes`` for the plane orientations ``kinds`` ("horizontal":
+    normal = ``down``, the camera-frame down direction [3]; "vertical": normal orthogonal to it); [] without down."""
+    if down is None:
+        return []
+    down = (down / down.norm()).double()
+    helper = torch.zeros(3, dtype=torch.float64, device=down.device)
+    helper[int(down.abs().argmin())] = 1.0
+    e1 = torch.linalg.cross(down, helper)
+    e1 = e1 / e1.norm()
+    e2 = torch.linalg.cross(down, e1)
+    known = {"horizontal": down[:, None], "vertical": torch.stack((e1, e2), 1)}
+    unknown = set(kinds) - set(known)
+    if unknown:
+        raise PlaneSweepInputError(f"oriented_planes: unknown kind(s) {sorted(unknown)}; use 'horizontal', 'vertical'")
+    return [known[kind] for kind in kinds]

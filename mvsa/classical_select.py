@@ -32,12 +32,13 @@ __all__ = ["candidate_table", "colour_cost", "depth_warp", "segment_costs", "sel
 
 
 def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int, max_neighbours: int,
-                    offsets: tuple[int, ...] = (2, 5)) -> torch.Tensor:
+                    offsets: tuple[int, ...] = (2, 5), shared_rounds: int | None = None) -> torch.Tensor:
     """[S, C] plane ids (round * S + segment; -1 = none): the segment's own planes, then its neighbours' planes.
 
     ``plane_ok`` [rounds * S] bool; ``segments`` [h, w] (-1 = none). Neighbours are segments met at
     ``offsets`` pixels to the right or below, ordered by how often (the length of the shared edge) times
-    (rounds - round): a neighbour's first plane before its later ones.
+    (rounds - round): a neighbour's first plane before its later ones. Only the first ``shared_rounds`` rounds
+    (None: all) are offered to the neighbours.
     """
     device = segments.device
     num_segments = plane_ok.numel() // rounds
@@ -56,11 +57,12 @@ def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int,
         pairs = torch.cat(pairs)
         keys, counts = torch.unique(pairs[:, 0] * num_segments + pairs[:, 1], return_counts=True)
         a, b = keys // num_segments, keys % num_segments
-        for r in range(rounds):  # every plane of the neighbour, its first plane first
+        shared = rounds if shared_rounds is None else shared_rounds
+        for r in range(shared):  # the neighbour's planes, its first plane first
             ok = plane_ok[r * num_segments + b]
             entries_seg.append(a[ok])
             entries_plane.append(r * num_segments + b[ok])
-            entries_prio.append(counts[ok] * (rounds - r))
+            entries_prio.append(counts[ok] * (shared - r))
     seg_e, plane_e, prio_e = torch.cat(entries_seg), torch.cat(entries_plane), torch.cat(entries_prio)
     order = torch.argsort(prio_e, descending=True, stable=True)
     order = order[torch.argsort(seg_e[order], stable=True)]

@@ -286,6 +286,7 @@ def test_precompute_model_classical_writes_maps(tmp_path):
     # weights-free: the capture's own 64x48 (sides multiples of 8), not a 32-multiple that resamples it
     assert index["settings"]["model_resolution_hw"] == [48, 64]
     assert index["settings"]["classical_oriented"] == [["horizontal", "vertical"], 0.8]
+    assert index["settings"]["classical_contacts"] == [["horizontal"], 0.03, 8]
     depth = folder.load_depth("frame_00001")
     assert depth.shape == (48, 64) and (depth > 0).mean() > 0.9
     confidence = folder.load_confidence("frame_00001", depth.shape)
