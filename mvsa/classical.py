@@ -187,11 +187,11 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
     planes = propagate_labels(torch.where(region >= 0, seeds, torch.full_like(seeds, -1)), region)
     planes = torch.where(single, segments, torch.where(region >= 0, planes, torch.full_like(planes, -1)))
     planes = torch.where(segments >= 0, planes, torch.full_like(planes, -1))
-    if config.contact_planes:  # candidates only, after the oriented rounds (mvsa.classical_contacts)
+    contact_bases = oriented_bases(down, config.contact_planes, "contact_planes")
+    if contact_bases:  # candidates only, after the oriented rounds (mvsa.classical_contacts)
         free = torch.cat(thetas[:config.planes_per_segment])
-        for theta, support in contact_planes(rays, segments, planes, free, oriented_bases(down, config.contact_planes),
-                                             config.contact_threshold, config.min_contact_points,
-                                             max(1, config.hypotheses // 3), generator):
+        for theta, support in contact_planes(rays, segments, planes, free, contact_bases, config.contact_threshold,
+                                             config.min_contact_points, max(1, config.hypotheses // 3), generator):
             thetas.append(theta)
             supports.append(support)
     return torch.cat(thetas), torch.cat(supports), planes
@@ -268,7 +268,7 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     if theta.shape[0]:
         rounds = theta.shape[0] // num_segments
         # a neighbour's contact planes pass through the lines where *it* meets its own neighbours: not offered
-        contacts = len(oriented_bases(inputs.down, config.contact_planes))
+        contacts = len(config.contact_planes) if inputs.down is not None else 0  # planar_prior's last rounds
         table = candidate_table(support > 0, segments, rounds, config.neighbour_planes, shared_rounds=rounds - contacts)
         per_pixel = table[segments.clamp_min(0)]  # [h, w, C]
         per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))

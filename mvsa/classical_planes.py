@@ -134,9 +134,11 @@ def fit_planes(
     return PlaneFit(theta=theta @ basis.T, support=support, inlier=inlier)
 
 
-def oriented_bases(down: torch.Tensor | None, kinds: tuple[str, ...]) -> list[torch.Tensor]:
+def oriented_bases(down: torch.Tensor | None, kinds: tuple[str, ...], setting: str = "oriented_planes"
+                   ) -> list[torch.Tensor]:
     """The [3, k] bases of ``mvsa.classical_planes.fit_planes`` for the plane orientations ``kinds`` ("horizontal":
-    normal = ``down``, the camera-frame down direction [3]; "vertical": normal orthogonal to it); [] without down."""
+    normal = ``down``, the camera-frame down direction [3]; "vertical": normal orthogonal to it); [] without down.
+    An unknown kind is an error that names ``setting`` (the ClassicalConfig field the kinds came from)."""
     if down is None:
         return []
     down = (down / down.norm()).double()
@@ -148,5 +150,5 @@ def oriented_bases(down: torch.Tensor | None, kinds: tuple[str, ...]) -> list[to
     known = {"horizontal": down[:, None], "vertical": torch.stack((e1, e2), 1)}
     unknown = set(kinds) - set(known)
     if unknown:
-        raise PlaneSweepInputError(f"oriented_planes: unknown kind(s) {sorted(unknown)}; use 'horizontal', 'vertical'")
+        raise PlaneSweepInputError(f"{setting}: unknown kind(s) {sorted(unknown)}; use 'horizontal', 'vertical'")
     return [known[kind] for kind in kinds]

@@ -37,8 +37,8 @@ def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int,
 
     ``plane_ok`` [rounds * S] bool; ``segments`` [h, w] (-1 = none). Neighbours are segments met at
     ``offsets`` pixels to the right or below, ordered by how often (the length of the shared edge) times
-    (rounds - round): a neighbour's first plane before its later ones. Only the first ``shared_rounds`` rounds
-    (None: all) are offered to the neighbours.
+    (shared rounds - round): a neighbour's first plane before its later ones. Only the first ``shared_rounds``
+    rounds (None: all) are offered to the neighbours.
     """
     device = segments.device
     num_segments = plane_ok.numel() // rounds

@@ -171,8 +171,13 @@ def test_oriented_bases_name_the_kinds():
     np.testing.assert_allclose((vertical.T @ vertical).numpy(), np.eye(2), atol=1e-12)
     np.testing.assert_allclose((vertical.T @ unit).numpy(), 0.0, atol=1e-12)
     assert oriented_bases(None, ("horizontal",)) == []
-    with pytest.raises(PlaneSweepInputError, match="slanted"):
+    with pytest.raises(PlaneSweepInputError, match="oriented_planes.*slanted"):
         oriented_bases(down, ("slanted",))
+    # the contact planes' kinds come from their own setting, which the error names
+    with pytest.raises(PlaneSweepInputError, match="contact_planes.*slanted"):
+        complete_depth(_inputs(*_views(_box_scene(), [[-1.2, -2.5, 1.6], [0.4, -2.5, 1.5]], [0.2, 1.0, 0.6]),
+                               torch.ones(H, W), torch.ones(H, W), oriented=True),
+                       ClassicalConfig(contact_planes=("slanted",)))
 
 
 @pytest.mark.parametrize("oriented", [False, True])
