@@ -50,7 +50,8 @@ from mvsa.classical_contacts import contact_planes
 from mvsa.classical_ground import ground_normal, ground_sweep
 from mvsa.classical_planes import fit_planes, oriented_bases, plane_inverse_depth
 from mvsa.classical_select import candidate_table, colour_cost, depth_warp, segment_costs, select_depth, source_costs
-from mvsa.classical_segments import connected_components, neighbour_links, propagate_labels, relabel_small
+from mvsa.classical_segments import (connected_components, neighbour_links, propagate_labels, relabel_small,
+                                     split_flat_segments)
 from mvsa.inputs import images_channels_first
 from mvsa.planesweep import PlaneSweep, PlaneSweepInputError, _as_float_images
 from mvsa.prediction import MVSAPrediction
@@ -102,19 +103,34 @@ def _resize_depth(depth: torch.Tensor, size: tuple[int, int], mode: str = "bilin
     return torch.exp(_resize(torch.log(depth).unsqueeze(1), size, mode))[:, 0]
 
 
-def segment_image(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
-    """[3, h, w] -> segment id per pixel [h, w] long, -1 for segments below the size limit."""
+def segment_layers(image: torch.Tensor, config: ClassicalConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """[3, h, w] -> (segments before the flat-segment cut, segments), each [h, w] long with -1 for segments
+    below the size limit."""
     right, down = neighbour_links(image, config.edge_threshold, config.edge_blur, config.edge_span_threshold)
     components = connected_components(right, down)
     min_pixels = max(4, int(config.min_segment_fraction * image.shape[-1] * image.shape[-2]))
-    segments, _ = relabel_small(components, min_pixels)
-    return segments
+    coarse, _ = relabel_small(components, min_pixels)
+    if config.flat_edge_threshold <= 0:
+        return coarse, coarse
+    fine_right, fine_down = neighbour_links(image, config.flat_edge_threshold, 0.0, 2 * config.flat_edge_threshold)
+    return coarse, split_flat_segments(coarse, fine_right, fine_down, min_pixels, config.flat_split_cover)
 
 
-def near_edge(image: torch.Tensor, config: ClassicalConfig, band: int | None = None) -> torch.Tensor:
-    """[h, w] bool: within ``band`` (default ``seed_band``) pixels of a colour step of at least ``edge_threshold``."""
+def segment_image(image: torch.Tensor, config: ClassicalConfig) -> torch.Tensor:
+    """[3, h, w] -> segment id per pixel [h, w] long, -1 for segments below the size limit."""
+    return segment_layers(image, config)[1]
+
+
+def near_edge(image: torch.Tensor, config: ClassicalConfig, band: int | None = None,
+              layers: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """[h, w] bool: within ``band`` (default ``seed_band``) pixels of a colour step of at least ``edge_threshold``
+    or (with ``layers``, :func:`segment_layers`' pair) of a flat-segment cut."""
     band = config.seed_band if band is None else band
     right, down = neighbour_links(image, config.edge_threshold, 0.0)
+    if layers is not None:
+        coarse, segments = layers
+        right = right & ~((coarse[:, 1:] == coarse[:, :-1]) & (segments[:, 1:] != segments[:, :-1]))
+        down = down & ~((coarse[1:] == coarse[:-1]) & (segments[1:] != segments[:-1]))
     h, w = image.shape[-2:]
     edge = torch.zeros(h, w, dtype=torch.bool, device=image.device)
     edge[:, 1:] |= ~right
@@ -248,8 +264,9 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     photometric costs."""
     h, w = inputs.sweep_depth.shape
     rays = camera_rays(inputs.K.double(), h, w)  # [h, w, 3], z = 1
-    segments = segment_image(inputs.image, config)
-    band = near_edge(inputs.image, config)
+    layers = segment_layers(inputs.image, config)
+    segments = layers[1]
+    band = near_edge(inputs.image, config, layers=layers)
     confident = (inputs.sweep_score >= config.confident_score) & band
     if inputs.neighbour_depths is not None and config.seed_min_agree > 0:
         # a seed the other views' own sweeps do not confirm is dropped (occluder depths beside edges)
@@ -282,7 +299,7 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     costs = torch.stack([colour_cost(cost, config.cost_truncation, config.cost_top_k) for cost in per_source])  # [K, h, w]
     foreign = torch.stack([(planes >= 0) & (planes % num_segments != segments) for planes in slots]
                           + [torch.zeros_like(segments, dtype=torch.bool)])
-    cost_band = band if config.cost_band == config.seed_band else near_edge(inputs.image, config, config.cost_band)
+    cost_band = band if config.cost_band == config.seed_band else near_edge(inputs.image, config, config.cost_band, layers)
     segment_cost = None
     if config.segment_sources < 1.0:
         segment_cost = segment_costs(per_source, segments, cost_band, config.cost_truncation, config.segment_sources)

@@ -17,7 +17,7 @@ __all__ = ["ClassicalConfig"]
 class ClassicalConfig:
     """Settings of the weights-free estimator (sweep, segments, planar prior, re-scoring)."""
 
-    sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(top_k=2))
+    sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(top_k=2, variance_eps=1e-5))
     """The plane sweep that gives the confident depths: matching on a 160x120 grid as ``--model planesweep``,
     but the mean of the best 2 sources' NCC instead of 3. The edges that seed the planes are often seen by
     only 2 of the sources (16-view synthetic orbits: 29 % of frame 10's pixels are seen by 3 of its 7 sources);
@@ -58,6 +58,14 @@ class ClassicalConfig:
     tau of the completed depth (with ``segment_sources`` 0.5) off -> 0.03 -> 0.04: room none / low / full 64.3 /
     69.0 / 76.1 -> 68.4 / 71.0 / 76.3 -> 68.7 / 71.4 / 76.5; objects 45.7 / 58.3 / 76.3 -> 43.6 / 58.5 / 75.7 ->
     45.1 / 58.0 / 76.0; outdoor 15.6 / 19.1 / 39.4 -> 17.3 / 22.8 / 38.2 -> 15.3 / 22.6 / 39.3 %."""
+    flat_edge_threshold: float = 0.003
+    """Then each segment is cut again where neighbours differ by this much without blur (and by ``2 x`` this across
+    the span; 0 = off), if the cut leaves large pieces (``flat_split_cover``): the facets of a uniformly painted
+    faceted wall or backdrop differ by 1-4 levels of 8 bits, below ``edge_threshold``, so they merged into one segment
+    that no plane fits, and their edges were not near an edge for the seeds."""
+    flat_split_cover: float = 0.9
+    """... a segment is cut only where its pieces of at least ``min_segment_fraction`` of the image cover this share of
+    it: faint texture or sensor noise at that threshold crumbles into crumbs and leaves the segment whole."""
     seed_band: int = 2
     """Only confident pixels within this many completion pixels of an image edge seed the planes: further
     inside a weak face the sweep's window only sees the edge and copies its depth (foreground fattening).

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["neighbour_links", "connected_components", "propagate_labels", "relabel_small"]
+__all__ = ["neighbour_links", "connected_components", "propagate_labels", "relabel_small", "split_flat_segments"]
 
 
 def _blur(image: torch.Tensor, sigma: float) -> torch.Tensor:
@@ -124,3 +124,47 @@ def propagate_labels(labels: torch.Tensor, region: torch.Tensor, max_rounds: int
             break
         labels = grown
     return labels
+
+
+def split_flat_segments(segments: torch.Tensor, right: torch.Tensor, down: torch.Tensor, min_pixels: int,
+                        min_cover: float) -> torch.Tensor:
+    """Cut each segment along finer links where the cut leaves large pieces, else keep it whole.
+
+    ``segments`` [H, W] long (-1 = none), ``right`` [H, W-1] / ``down`` [H-1, W] the finer links (a lower
+    threshold, no blur). The finer components inside a segment are its pieces; a segment is split when
+    its pieces of at least ``min_pixels`` cover ``min_cover`` of it and there are two or more: the uniform
+    facets of a faceted wall or backdrop are large pieces, whereas faint texture or noise cut at the same
+    threshold crumbles into crumbs and keeps the segment whole. The crumbs of a split segment join the
+    geodesically nearest large piece of that segment. Returns segment ids 0..S'-1 (-1 as given).
+    """
+    same_right = segments[:, 1:] == segments[:, :-1]
+    same_down = segments[1:] == segments[:-1]
+    pieces = connected_components(right & same_right, down & same_down)  # [H, W] within segments
+    large = torch.bincount(pieces.flatten())[pieces] >= min_pixels  # [H, W]
+    valid = segments >= 0
+    num_segments = int(segments.max()) + 1 if bool(valid.any()) else 0
+    if num_segments == 0:
+        return segments
+    seg = segments[valid]
+    total = torch.bincount(seg, minlength=num_segments)
+    covered = torch.bincount(seg, weights=large[valid].double(), minlength=num_segments)
+    # pieces per segment: each large piece's first pixel is counted once
+    heads = torch.unique(pieces[valid & large])
+    piece_segment = torch.zeros(int(pieces.max()) + 1, dtype=torch.long, device=segments.device)
+    piece_segment[pieces[valid]] = seg
+    count = torch.bincount(piece_segment[heads], minlength=num_segments)
+    split = (covered >= min_cover * total) & (count >= 2)  # [S]
+    if not bool(split.any()):
+        return segments
+    in_split = valid & split[segments.clamp_min(0)]
+    key = torch.where(in_split, pieces + num_segments, segments)  # disjoint from the unsplit segment ids
+    key = torch.where(in_split & ~large, torch.full_like(key, -1), key)
+    # regions: a split segment's own id; -1 for the unsplit ones and -2 for pixels of no segment (never filled)
+    region = torch.where(in_split, segments, torch.where(valid, -1, -2))
+    key = propagate_labels(key, region)
+    key = torch.where(in_split & (key < 0), segments, key)  # a split segment without a large piece near: unreachable
+    kept = key >= 0
+    _, compact = torch.unique(key[kept], return_inverse=True)
+    out = torch.full_like(segments, -1)
+    out[kept] = compact
+    return out

@@ -292,6 +292,7 @@ def test_precompute_model_classical_writes_maps(tmp_path):
     assert index["settings"]["model_resolution_hw"] == [48, 64]
     assert index["settings"]["classical_oriented"] == [["horizontal", "vertical"], 0.8]
     assert index["settings"]["classical_contacts"] == [["horizontal"], 0.03, 8]
+    assert index["settings"]["classical_facets"] == [0.003, 0.9, 1e-5]
     depth = folder.load_depth("frame_00001")
     assert depth.shape == (48, 64) and (depth > 0).mean() > 0.9
     confidence = folder.load_confidence("frame_00001", depth.shape)
