@@ -12,7 +12,8 @@ edges with planar priors, in the spirit of ACMP's planar priors from confident p
    depth is a seed only where a source's *own* sweep measured the same point (cross-view consistency,
    :mod:`mvsa.classical_consistency`): beside occluders many edge depths are the occluder's;
 2. **segments**: the reference image is cut into 4-connected regions of near-constant colour
-   (:mod:`mvsa.classical_segments`): on a weakly textured face, the face;
+   (:mod:`mvsa.classical_segments`): on a weakly textured face, the face; a region of uniform facets a few
+   8-bit levels apart is cut into its facets (``flat_edge_threshold``), and those cuts seed like edges;
 3. **planar prior**: per segment, RANSAC + least-squares planes of the confident depths in inverse
    depth (:mod:`mvsa.classical_planes`; up to ``planes_per_segment`` planes, each pixel taking the
    plane of the geodesically nearest inlier of its segment), and the segment's best horizontal and best

@@ -23,7 +23,12 @@ class ClassicalConfig:
     only 2 of the sources (16-view synthetic orbits: 29 % of frame 10's pixels are seen by 3 of its 7 sources);
     with 3 the third is an unseen source (-1) and the true depth cannot reach ``confident_score``, so the
     winner is a depth where some other edge matches. Room/none 16 views 320x240, all 16 frames (tau of the
-    completed depth): 50.1 % with 3, 62.0 % with 2; objects/none 43.9 vs 42.8 % (noise of the plane fits)."""
+    completed depth): 50.1 % with 3, 62.0 % with 2; objects/none 43.9 vs 42.8 % (noise of the plane fits).
+    Its NCC variance floor is 1e-5 (``--model planesweep``: 1e-4, which capped the NCC of a 0.012 step at 0.26):
+    with ``flat_edge_threshold``, 40 views 640x480, frames 0/10/20, selection tau room/low 81.3 / 69.3 / 77.4 ->
+    93.7 / 81.6 / 80.3 %, objects/none 56.5 / 48.9 / 61.7 -> 65.3 / 58.4 / 65.6 %, room/full 92.8 / 92.7 / 90.5 ->
+    93.0 / 89.4 / 90.7 %; with Gaussian noise of 2 levels on the images, room/low 84.4 / 74.8 / 71.6 (old settings)
+    -> 92.0 / 81.5 / 66.8 %, objects/none 54.7 / 51.8 / 54.0 -> 58.9 / 68.3 / 56.6 %."""
     ground_sweep: bool = True
     """Also sweep planes parallel to the ground (mvsa.classical_ground; down from the cameras' x axes) and let
     each pixel of the seeding sweep keep whichever of the two matched better: a road or floor seen at a grazing
@@ -62,7 +67,11 @@ class ClassicalConfig:
     """Then each segment is cut again where neighbours differ by this much without blur (and by ``2 x`` this across
     the span; 0 = off), if the cut leaves large pieces (``flat_split_cover``): the facets of a uniformly painted
     faceted wall or backdrop differ by 1-4 levels of 8 bits, below ``edge_threshold``, so they merged into one segment
-    that no plane fits, and their edges were not near an edge for the seeds."""
+    that no plane fits, and their edges were not near an edge for the seeds. 40 views 640x480, frames 0/10/20,
+    selection tau without -> with the cut (seeding floor 1e-4): room/none 76.7 / 61.9 / 80.1 -> 76.3 / 94.3 / 90.7 %,
+    objects/none 56.1 / 47.5 / 59.7 -> 56.5 / 48.9 / 61.7 % (65.3 / 58.4 / 65.6 with the 1e-5 floor), room/low and
+    objects/low unchanged (nothing is cut). Segmenting everything at 0.003 without blur instead (no test of the
+    pieces): room/low 81.3 / 69.3 / 77.4 -> 47.0 / 33.0 / 32.8 %."""
     flat_split_cover: float = 0.9
     """... a segment is cut only where its pieces of at least ``min_segment_fraction`` of the image cover this share of
     it: faint texture or sensor noise at that threshold crumbles into crumbs and leaves the segment whole."""
