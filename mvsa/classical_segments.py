@@ -162,7 +162,8 @@ def split_flat_segments(segments: torch.Tensor, right: torch.Tensor, down: torch
     # regions: a split segment's own id; -1 for the unsplit ones and -2 for pixels of no segment (never filled)
     region = torch.where(in_split, segments, torch.where(valid, -1, -2))
     key = propagate_labels(key, region)
-    key = torch.where(in_split & (key < 0), segments, key)  # a split segment without a large piece near: unreachable
+    # a guard only: a segment is connected and a split one holds large pieces, so every crumb was reached
+    key = torch.where(in_split & (key < 0), segments, key)
     kept = key >= 0
     _, compact = torch.unique(key[kept], return_inverse=True)
     out = torch.full_like(segments, -1)
