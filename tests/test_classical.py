@@ -64,11 +64,12 @@ def _inputs(K, views, sweep_depth, sweep_score, oriented=False):
                             down=down)
 
 
-def _edge_sweep(image, truth, config, wrong_fraction=0.0, seed=0):
+def _edge_sweep(image, truth, config, wrong_fraction=0.0, seed=0, layers=None):
     """What a plane sweep gives on a textureless view: the truth (1 % noise) near image edges, confident;
-    a random depth and no confidence elsewhere. ``wrong_fraction`` of the confident pixels are planted wrong."""
+    a random depth and no confidence elsewhere. ``wrong_fraction`` of the confident pixels are planted wrong.
+    ``layers`` (mvsa.classical.segment_layers): the flat-segment cuts are edges too, as in prepare_completion."""
     g = torch.Generator().manual_seed(seed)
-    band = near_edge(image, config)
+    band = near_edge(image, config, layers=layers)
     noisy = truth * (1 + 0.01 * torch.randn(truth.shape, generator=g, dtype=truth.dtype))
     junk = truth[truth > 0].median() * (0.5 + torch.rand(truth.shape, generator=g, dtype=truth.dtype))
     depth = torch.where(band & (truth > 0), noisy, junk)

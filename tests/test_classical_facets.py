@@ -7,7 +7,7 @@ facet a few 8-bit levels apart: below ``edge_threshold``, so the facets merge in
 from __future__ import annotations
 
 import torch
-from test_classical import _inputs, _tau, _views
+from test_classical import _edge_sweep, _inputs, _tau, _views
 
 from mvsa.classical import ClassicalConfig, complete_depth, near_edge, segment_layers
 from mvsa.classical_segments import connected_components, neighbour_links, relabel_small, split_flat_segments
@@ -78,12 +78,8 @@ def test_a_faceted_backdrop_gets_its_facets_planes():
     tau = {}
     for config in (ClassicalConfig(), off):
         layers = segment_layers(image, config)
-        band = near_edge(image, config, layers=layers)  # the seeds the sweep gives: the truth (1 % noise) near edges
-        g = torch.Generator().manual_seed(0)
-        noisy = truth * (1 + 0.01 * torch.randn(truth.shape, generator=g, dtype=truth.dtype))
-        junk = truth[valid].median() * (0.5 + torch.rand(truth.shape, generator=g, dtype=truth.dtype))
-        depth = torch.where(band & valid, noisy, junk).float()
-        out = complete_depth(_inputs(K, views, depth, band.float() * 0.9, oriented=True), config)
+        depth, score, _ = _edge_sweep(image, truth, config, layers=layers)  # seeds on the edges and the cuts
+        out = complete_depth(_inputs(K, views, depth, score, oriented=True), config)
         tau[config.flat_edge_threshold] = _tau(out["depth"].double(), truth, interior)
         assert int(layers[1].max()) >= int(layers[0].max())
     assert tau[ClassicalConfig().flat_edge_threshold] > 0.9, tau
