@@ -4,7 +4,8 @@ A segment is a 4-connected set of pixels whose neighbouring colours differ by le
 on a weakly textured or uniformly painted face that is the face, bounded by the image edges where
 the surface (normal, material, occlusion) changes. Everything runs on the tensors' device in plain
 PyTorch: connected components by min-label propagation with pointer jumping (O(log) rounds on
-convex regions, bounded by the region's geodesic diameter in the worst case).
+convex regions, bounded by the region's geodesic diameter in the worst case). On CPU tensors, where numba is
+installed, the same labels come from the kernels of :mod:`mvsa.classical_fused` (``backend="auto"``).
 """
 
 from __future__ import annotations
@@ -67,9 +68,49 @@ def _neighbour_min(labels: torch.Tensor, right: torch.Tensor, down: torch.Tensor
     return torch.minimum(out, torch.cat((fill, from_up), 0))
 
 
-def connected_components(right: torch.Tensor, down: torch.Tensor, max_rounds: int = 4096) -> torch.Tensor:
-    """Component id of every pixel ([H, W] long, ids 0..K-1 in order of first pixel) from the links."""
+_FUSED: list = []
+
+
+def _fused_kernels():
+    """(components, grow_labels) of mvsa.classical_fused when numba imports and compiles here, else None."""
+    if not _FUSED:
+        try:
+            import numpy as np
+
+            from mvsa.classical_fused import components, grow_labels
+
+            links = np.ones((2, 1), np.bool_)
+            components(links, links.T.copy(), np.empty((2, 2), np.int64))  # compiles (or loads the cache) once
+            grow_labels(np.array([[0, -1]], np.int64), np.zeros((1, 2), np.int64), 4)
+            _FUSED.append((components, grow_labels))
+        except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch rounds
+            _FUSED.append(None)
+    return _FUSED[0]
+
+
+def _use_fused(backend: str, *tensors: torch.Tensor):
+    if backend not in ("auto", "numba", "torch"):
+        raise ValueError(f"backend must be 'auto', 'numba' or 'torch', not {backend!r}")
+    if backend == "torch" or any(t.device.type != "cpu" for t in tensors):
+        return None
+    kernels = _fused_kernels()
+    if backend == "numba" and kernels is None:
+        raise RuntimeError("backend='numba' but numba is not installed or its kernels do not compile here")
+    return kernels
+
+
+def connected_components(right: torch.Tensor, down: torch.Tensor, max_rounds: int = 4096,
+                         backend: str = "auto") -> torch.Tensor:
+    """Component id of every pixel ([H, W] long, ids 0..K-1 in order of first pixel) from the links.
+
+    ``backend``: "auto" (numba's union-find on CPU tensors where it is installed, else PyTorch), "numba" or
+    "torch"; the labels are the same."""
     height, width = down.shape[0] + 1, right.shape[1] + 1
+    kernels = _use_fused(backend, right, down)
+    if kernels is not None:
+        out = torch.empty(height, width, dtype=torch.long)
+        kernels[0](right.contiguous().numpy(), down.contiguous().numpy(), out.numpy())
+        return out
     big = height * width
     labels = torch.arange(big, device=right.device).view(height, width)
     for _ in range(max_rounds):
@@ -98,13 +139,20 @@ def relabel_small(labels: torch.Tensor, min_pixels: int) -> tuple[torch.Tensor, 
     return new_id[labels], counts[keep]
 
 
-def propagate_labels(labels: torch.Tensor, region: torch.Tensor, max_rounds: int = 4096) -> torch.Tensor:
+def propagate_labels(labels: torch.Tensor, region: torch.Tensor, max_rounds: int = 4096,
+                     backend: str = "auto") -> torch.Tensor:
     """Fill the -1 pixels of ``labels`` from labelled 4-neighbours of the same ``region`` id.
 
     Geodesic nearest-seed growth (each round extends every labelled area by one pixel, a tie taking
     the larger label), so a label never crosses from one region into another: pixels of a face are
-    filled only from seeds on that face. Pixels whose region holds no seed stay -1.
+    filled only from seeds on that face. Pixels whose region holds no seed stay -1. ``backend`` as
+    :func:`connected_components` (numba: a breadth-first front, the same labels).
     """
+    kernels = _use_fused(backend, labels, region)
+    if kernels is not None:
+        out = labels.to(torch.long).clone().contiguous()
+        kernels[1](out.numpy(), region.to(torch.long).contiguous().numpy(), max_rounds)
+        return out.to(labels.dtype)
     labels = labels.clone()
     for _ in range(max_rounds):
         empty = labels < 0

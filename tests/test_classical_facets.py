@@ -6,11 +6,13 @@ facet a few 8-bit levels apart: below ``edge_threshold``, so the facets merge in
 
 from __future__ import annotations
 
+import pytest
 import torch
 from test_classical import _edge_sweep, _inputs, _tau, _views
 
 from mvsa.classical import ClassicalConfig, complete_depth, near_edge, segment_layers
-from mvsa.classical_segments import connected_components, neighbour_links, relabel_small, split_flat_segments
+from mvsa.classical_segments import (connected_components, neighbour_links, propagate_labels, relabel_small,
+                                     split_flat_segments)
 from mvsa_splat.captures.synthetic.scenes import SceneBuilder
 
 
@@ -84,3 +86,25 @@ def test_a_faceted_backdrop_gets_its_facets_planes():
         assert int(layers[1].max()) >= int(layers[0].max())
     assert tau[ClassicalConfig().flat_edge_threshold] > 0.9, tau
     assert tau[0.0] < 0.6, tau
+
+
+@pytest.mark.parametrize("shape, link", [((1, 1), 0.5), ((1, 9), 0.5), ((9, 1), 0.5), ((30, 40), 0.55),
+                                         ((30, 40), 0.9), ((120, 160), 0.97)])
+def test_numba_segments_are_the_pytorch_rounds(shape, link):
+    """The compiled connected components and label growth (mvsa.classical_fused) give exactly the labels of the
+    PyTorch rounds, max_rounds and region ids < 0 included."""
+    pytest.importorskip("numba")
+    height, width = shape
+    g = torch.Generator().manual_seed(height * 1000 + width)
+    right = torch.rand(height, width - 1, generator=g) < link
+    down = torch.rand(height - 1, width, generator=g) < link
+    labels = connected_components(right, down, backend="torch")
+    assert torch.equal(connected_components(right, down, backend="numba"), labels)
+    seeds = torch.where(torch.rand(shape, generator=g) < 0.02, torch.randint(0, 40, shape, generator=g),
+                        torch.full(shape, -1))
+    region = torch.where(torch.rand(shape, generator=g) < 0.1, torch.full_like(labels, -1), labels)
+    for rounds in (4096, 3):
+        expected = propagate_labels(seeds, region, rounds, backend="torch")
+        assert torch.equal(propagate_labels(seeds, region, rounds, backend="numba"), expected)
+    with pytest.raises(ValueError, match="backend"):
+        connected_components(right, down, backend="cuda")
