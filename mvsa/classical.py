@@ -25,7 +25,12 @@ edges with planar priors, in the spirit of ACMP's planar priors from confident p
    its neighbours' planes (all of them, each neighbour's first plane first) and the sweep's depth by a multi-view
    photometric cost aggregated over the segment's edge band (per source, then the best half of the sources)
    and over a window; ties (uniform faces) go to the planes, clearly better matches
-   (textured, non-planar detail) to the sweep.
+   (textured, non-planar detail) to the sweep;
+5. **second stage** over a capture (``predict(src_completed_depths=...)``, :func:`second_stage`): the sources'
+   own completions vote on every candidate (a source that saw a surface *behind* it votes against it: free
+   space), give each segment one more candidate, the plane of those completions moved into this view
+   (:mod:`mvsa.classical_transfer`), and hide the colours of a source that sees an occluder in front of a
+   candidate point (a floor's band along a table's edge is scored only by the sources that see the floor there).
 
 Confidence is not decided here: ``mvsa_splat precompute`` computes it from the multi-view geometric
 consistency of the maps of all views (``mvsa_splat.precompute.confidence``), so a completed pixel is
@@ -39,7 +44,7 @@ of the inputs in plain PyTorch.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -50,9 +55,11 @@ from mvsa.classical_consistency import seed_agreement, visibility_votes
 from mvsa.classical_contacts import contact_planes
 from mvsa.classical_ground import ground_normal, ground_sweep
 from mvsa.classical_planes import fit_planes, oriented_bases, plane_inverse_depth
-from mvsa.classical_select import candidate_table, colour_cost, depth_warp, segment_costs, select_depth, source_costs
+from mvsa.classical_select import (candidate_table, colour_cost, depth_warp, segment_costs, select_depth, source_costs,
+                                   visible_source_costs)
 from mvsa.classical_segments import (connected_components, neighbour_links, propagate_labels, relabel_small,
                                      split_flat_segments)
+from mvsa.classical_transfer import transferred_planes
 from mvsa.inputs import images_channels_first
 from mvsa.planesweep import PlaneSweep, PlaneSweepInputError, _as_float_images
 from mvsa.prediction import MVSAPrediction
@@ -223,12 +230,13 @@ def _plane_depth(theta: torch.Tensor, planes: torch.Tensor, rays: torch.Tensor) 
 
 
 def geometric_segment_cost(depths: torch.Tensor, segments: torch.Tensor, inputs: CompletionInputs,
-                           rel_tol: float) -> torch.Tensor:
+                           rel_tol: float, votes: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """[K, S] per candidate and segment: the share of the sources' votes that see through its depths
     (mvsa.classical_consistency.visibility_votes against the sources' own completions), over the segment's
-    pixels that got a vote; 0.5 where none did."""
-    agree, against = visibility_votes(depths.float(), inputs.K, inputs.world_T_cam, inputs.neighbour_completed,
-                                      inputs.neighbour_completed_K, inputs.src_world_T_cam, rel_tol)
+    pixels that got a vote; 0.5 where none did. ``votes``: those ``(agree, against)`` if already counted."""
+    agree, against = votes if votes is not None else visibility_votes(
+        depths.float(), inputs.K, inputs.world_T_cam, inputs.neighbour_completed, inputs.neighbour_completed_K,
+        inputs.src_world_T_cam, rel_tol)
     num_slots = depths.shape[0]
     num_segments = int(segments.max()) + 1 if int(segments.max()) >= 0 else 0
     if num_segments == 0:
@@ -320,21 +328,88 @@ def complete_depth(inputs: CompletionInputs, config: ClassicalConfig,
     :class:`CompletionState`; passed back with the same ``inputs``, only the selection is redone).
     """
     state = prepare_completion(inputs, config) if state is None else state
-    segment_cost = state.segment_cost
+    work, votes = state, None
+    if inputs.neighbour_completed is not None and state.segment_cost is not None:
+        work, votes = second_stage(state, inputs, config)
+    segment_cost = work.segment_cost
     if inputs.neighbour_completed is not None and config.geometric_weight > 0 and segment_cost is not None:
         segment_cost = segment_cost + config.geometric_weight * geometric_segment_cost(
-            state.depths, state.segments, inputs, config.geometric_rel_tol)
-    num_slots = state.depths.shape[0]
-    choice = select_depth(state.costs + state.extra, state.segments, state.cost_band, config.cost_window,
-                          num_slots - 1, config.sweep_penalty, config.cost_truncation, segment_cost, state.extra)
-    depth = state.depths.gather(0, choice[None])[0]
-    none = torch.full_like(state.segments, -1)[None]
-    planes = torch.cat((state.slots, none)).gather(0, choice[None])[0]
-    cost = state.costs.gather(0, choice[None])[0]
+            work.depths, work.segments, inputs, config.geometric_rel_tol, votes)
+    num_slots = work.depths.shape[0]
+    choice = select_depth(work.costs + work.extra, work.segments, work.cost_band, config.cost_window,
+                          num_slots - 1, config.sweep_penalty, config.cost_truncation, segment_cost, work.extra)
+    depth = work.depths.gather(0, choice[None])[0]
+    none = torch.full_like(work.segments, -1)[None]
+    planes = torch.cat((work.slots, none)).gather(0, choice[None])[0]
+    cost = work.costs.gather(0, choice[None])[0]
     return {
         "depth": depth.float(), "from_prior": planes >= 0, "cost": cost.float().nan_to_num(config.cost_truncation),
-        "segments": state.segments, "planes": planes, "theta": state.theta, "seeds": state.seeds, "state": state,
+        "segments": work.segments, "planes": planes, "theta": work.theta, "seeds": work.seeds, "state": state,
     }
+
+
+def second_stage(state: CompletionState, inputs: CompletionInputs, config: ClassicalConfig
+                 ) -> tuple[CompletionState, tuple[torch.Tensor, torch.Tensor] | None]:
+    """What the sources' own completions (``inputs.neighbour_completed``) add to ``state`` before the selection:
+
+    - ``transferred_planes``: one more plane slot before the sweep's, each segment's plane of those completions
+      moved into this view (mvsa.classical_transfer);
+    - ``occlusion_costs``: every slot's photometric costs again, leaving out the sources whose completion sees an
+      occluder in front of the point (mvsa.classical_select.visible_source_costs), with the sources' votes on
+      each point from the same projections (``(agree, against)`` [K, h, w], for ``geometric_segment_cost``).
+
+    Returns the new state and the votes (None without ``occlusion_costs``). ``state`` itself is unchanged, so that
+    a later completion with other sources' completions starts from the same candidates."""
+    segments = state.segments
+    h, w = segments.shape
+    work = state
+    new_depth = None
+    if config.transferred_planes:
+        fit = transferred_planes(segments, inputs.K, inputs.world_T_cam, inputs.neighbour_completed,
+                                 inputs.neighbour_completed_K, inputs.src_world_T_cam, config.plane_threshold,
+                                 config.hypotheses, config.min_plane_points, config.transfer_min_fraction,
+                                 torch.Generator().manual_seed(config.seed))
+        offset = state.theta.shape[0]  # the new planes' ids follow the view's own: round * S + segment
+        theta = torch.cat((state.theta, fit.theta))
+        safe = segments.clamp_min(0)
+        planned = ((segments >= 0) & (fit.support[safe] > 0) if fit.support.numel()
+                   else torch.zeros_like(segments, dtype=torch.bool))
+        ids = torch.where(planned, offset + safe, torch.full_like(segments, -1))
+        new_depth = _plane_depth(theta, ids, camera_rays(inputs.K.double(), h, w))
+        lo, hi = inputs.depth_range
+        new_depth = torch.where((new_depth > 0.5 * lo) & (new_depth < 2.0 * hi), new_depth, torch.zeros_like(new_depth))
+
+        def before_sweep(stack: torch.Tensor, new: torch.Tensor) -> torch.Tensor:
+            return torch.cat((stack[:-1], new[None].to(stack.dtype), stack[-1:]))
+
+        work = replace(state, theta=theta, slots=torch.cat((state.slots, ids[None])),
+                       depths=before_sweep(state.depths, new_depth), costs=before_sweep(state.costs, state.costs[-1]),
+                       segment_cost=before_sweep(state.segment_cost, state.segment_cost[-1]),
+                       extra=before_sweep(state.extra, torch.zeros_like(state.extra[0])))
+    if new_depth is None and not config.occlusion_costs:
+        return work, None
+    sweep = state.depths[-1]
+    warp = depth_warp(inputs.K, inputs.src_K, inputs.world_T_cam, inputs.src_world_T_cam, h, w,
+                      float(sweep[sweep > 0].median()) if bool((sweep > 0).any()) else 1.0)
+    if config.occlusion_costs:  # every slot again
+        per_source, agree, against, hidden_all = visible_source_costs(
+            inputs.image, inputs.src_images, warp, work.depths, config.cost_truncation, inputs.neighbour_completed,
+            config.geometric_rel_tol, config.hidden_far_ratio)
+    else:  # only the new slot, without the occlusion test
+        per_source, agree, against, hidden_all = visible_source_costs(
+            inputs.image, inputs.src_images, warp, new_depth[None], config.cost_truncation)
+    costs = torch.stack([colour_cost(cost, config.cost_truncation, config.cost_top_k) for cost in per_source])
+    if hidden_all is not None:
+        # far behind a surface in every view that has it in view: more likely too far (a plane far behind the
+        # scene) than hidden everywhere; with no colour left it would match for free, so it costs the truncation
+        costs = torch.where(hidden_all, torch.full_like(costs, config.cost_truncation), costs)
+    segment_cost = segment_costs(per_source, segments, state.cost_band, config.cost_truncation, config.segment_sources)
+    if config.occlusion_costs:
+        return replace(work, costs=costs.to(work.costs.dtype), segment_cost=segment_cost), (agree, against)
+    slot = work.depths.shape[0] - 2  # the new slot, before the sweep's
+    work.costs[slot] = costs[0].to(work.costs.dtype)
+    work.segment_cost[slot] = segment_cost[0]
+    return work, None
 
 
 def _source_maps(maps, name: str, batch: int, num_src: int, src_K: torch.Tensor, size_hw: tuple[int, int], device):

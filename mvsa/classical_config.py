@@ -161,6 +161,25 @@ class ClassicalConfig:
     54.3, room/low 78.0 / 78.3 / 78.2 / 77.9 %."""
     geometric_rel_tol: float = 0.03
     """... a source agrees with a depth within this fraction of it."""
+    transferred_planes: bool = True
+    """With the sources' own completed depths, each segment also tries the plane that those completions, moved into
+    this view, give it (mvsa.classical_transfer): a face fixed only by one straight edge (a ceiling under its far
+    wall) leaves its tilt about that edge open in this view but not in a view that sees another of its edges."""
+    transfer_min_fraction: float = 0.5
+    """... that plane is a candidate only where at least this fraction of the sources' points landing on the
+    segment are its inliers."""
+    occlusion_costs: bool = True
+    """With the sources' own completed depths, a source's colour counts for a candidate point only where that
+    source's completion is not nearer there (an occluder in that view: the band of a floor along a table's edge
+    matches the table's depth, not the floor's, in every source that the table hides it from)."""
+    hidden_far_ratio: float = 0.3
+    """... a candidate point that every source with it in view sees a surface in front of, nearer than this fraction
+    of the point's depth, costs the truncation instead of having no colour evidence: it is far behind what every
+    view saw (a plane far behind the scene), which would otherwise match for free. Frames 25 / 26 of room/none and
+    38 / 2 of outdoor/low, tau and abs-rel of the completed depth: without this rule 83.9 / 80.2 % (abs-rel 4.0 /
+    4.2 %) and 30.1 / 28.9 % (abs-rel 641 / 546 %); any hiding (0.97) 76.9 / 76.4 % (7.2 / 6.2 %) and 28.5 / 29.0
+    % (16 / 19 %); 0.5: 80.1 / 79.8 % (6.3 / 5.5 %) and 30.3 / 29.0 % (15 / 17 %); 0.3: 83.9 / 80.2 % (4.0 / 4.1 %)
+    and 30.2 / 29.1 % (16 / 18 %)."""
     cost_window: int = 3
     """Window (completion pixels, odd) of the local part of the cost; the segment mean is the other part."""
     sweep_penalty: float = 0.004

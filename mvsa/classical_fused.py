@@ -102,3 +102,90 @@ def grow_labels(labels: np.ndarray, region: np.ndarray, max_rounds: int) -> None
             flat[nxt[i]] = best[nxt[i]]
         front, nxt = nxt, front
         size = count
+
+
+@nb.njit(cache=True, nogil=True, parallel=True)
+def visible_costs(
+    image: np.ndarray,  # [3, h, w] float32 reference colours
+    src: np.ndarray,  # [M, 3, hs, ws] float32 source colours
+    A: np.ndarray,  # [M, h, w, 3] float32 (mvsa.classical_select.depth_warp)
+    b: np.ndarray,  # [M, 3] float32
+    depths: np.ndarray,  # [K, h, w] float32 candidate depths / unit (<= 0 = none)
+    src_depth: np.ndarray,  # [M, hd, wd] float32 the sources' depths / unit (0 = none); ignored without votes
+    votes: bool,
+    truncation: float,
+    rel_tol: float,
+    far_ratio: float,
+    out: np.ndarray,  # [K, M, h, w] float32 per-source cost (NaN = not seen, inf = no depth)
+    agree: np.ndarray,  # [K, h, w] int32
+    against: np.ndarray,  # [K, h, w] int32
+    hidden_all: np.ndarray,  # [K, h, w] bool
+) -> None:
+    """``mvsa.classical_select.visible_source_costs`` walking each (candidate, pixel) once over the sources:
+    the same projection, bilinear colour (grid_sample's zero padding, +0.5 pixel centres) and nearest depth
+    (round half to even, as grid_sample), in float32."""
+    num, height, width = depths.shape
+    num_src, _, hs, ws = src.shape
+    hd, wd = src_depth.shape[1], src_depth.shape[2]
+    sx, sy = wd / ws, hd / hs
+    for row in nb.prange(num * height):
+        k, y = row // height, row % height
+        for x in range(width):
+            d = depths[k, y, x]
+            valid = d > 0
+            if not valid:
+                for m in range(num_src):
+                    out[k, m, y, x] = np.inf
+                agree[k, y, x] = 0
+                against[k, y, x] = 0
+                hidden_all[k, y, x] = False
+                continue
+            n_agree, n_against, any_seen, any_hidden = 0, 0, False, False
+            for m in range(num_src):
+                p0 = d * A[m, y, x, 0] + b[m, 0]
+                p1 = d * A[m, y, x, 1] + b[m, 1]
+                z = d * A[m, y, x, 2] + b[m, 2]
+                if z > 1e-9:
+                    u, v = p0 / z, p1 / z
+                else:
+                    u, v = p0, p1
+                seen = (z > 0) and (u >= 0) and (u <= ws) and (v >= 0) and (v <= hs)
+                if not seen:
+                    out[k, m, y, x] = np.nan
+                    continue
+                if votes:
+                    ix = int(np.rint(u * sx - 0.5))
+                    iy = int(np.rint(v * sy - 0.5))
+                    measured = src_depth[m, iy, ix] if (0 <= ix < wd and 0 <= iy < hd) else 0.0
+                    if measured > 0:
+                        if abs(measured - z) < rel_tol * z:
+                            n_agree += 1
+                        if measured > (1.0 + rel_tol) * z:
+                            n_against += 1
+                        if measured < (1.0 - rel_tol) * z:
+                            if measured < far_ratio * z:
+                                any_hidden = True
+                            out[k, m, y, x] = np.nan
+                            continue
+                any_seen = True
+                fx, fy = u - 0.5, v - 0.5
+                x0, y0 = int(np.floor(fx)), int(np.floor(fy))
+                wx, wy = fx - x0, fy - y0
+                diff = 0.0
+                for c in range(3):
+                    value = 0.0
+                    for dy in range(2):
+                        yy = y0 + dy
+                        if yy < 0 or yy >= hs:
+                            continue
+                        wgt_y = wy if dy else 1.0 - wy
+                        for dx in range(2):
+                            xx = x0 + dx
+                            if xx < 0 or xx >= ws:
+                                continue
+                            value += (wx if dx else 1.0 - wx) * wgt_y * src[m, c, yy, xx]
+                    diff = max(diff, abs(value - image[c, y, x]))
+                out[k, m, y, x] = min(diff, truncation)
+            agree[k, y, x] = n_agree
+            against[k, y, x] = n_against
+            hidden_all[k, y, x] = any_hidden and not any_seen

@@ -28,7 +28,8 @@ import torch.nn.functional as F
 from mvsa.camera import camera_rays
 from mvsa.geometry import sample_image
 
-__all__ = ["candidate_table", "colour_cost", "depth_warp", "segment_costs", "select_depth", "source_costs"]
+__all__ = ["candidate_table", "colour_cost", "depth_warp", "segment_costs", "select_depth", "source_costs",
+           "visible_source_costs"]
 
 
 def candidate_table(plane_ok: torch.Tensor, segments: torch.Tensor, rounds: int, max_neighbours: int,
@@ -94,20 +95,114 @@ def depth_warp(K: torch.Tensor, src_K: torch.Tensor, world_T_cam: torch.Tensor, 
 
 
 def source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch.Tensor, torch.Tensor, float],
-                 depth: torch.Tensor, truncation: float) -> torch.Tensor:
+                 depth: torch.Tensor, truncation: float, src_depths: torch.Tensor | None = None,
+                 rel_tol: float = 0.03) -> torch.Tensor:
     """[M, h, w] photometric cost of a depth map per source: the max-channel |colour difference| truncated at
     ``truncation``; NaN where that source does not see the point, inf where the depth is invalid. ``warp`` from
-    :func:`depth_warp`."""
-    valid = depth > 0
+    :func:`depth_warp`.
+
+    ``src_depths`` [M, hs, ws] (the sources' own depths on their images' grid, 0 = none): a source whose depth at
+    the point is nearer than the point by more than ``rel_tol`` (relative) sees an occluder there, and its colour
+    says nothing about the point either (NaN), unless every source that has the point in view does (then all
+    keep their costs); :func:`visible_source_costs` also returns the sources' votes."""
+    return visible_source_costs(image, src_images, warp, depth[None], truncation, src_depths, rel_tol)[0][0]
+
+
+def visible_source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torch.Tensor, torch.Tensor, float],
+                         depths: torch.Tensor, truncation: float, src_depths: torch.Tensor | None = None,
+                         rel_tol: float = 0.03, far_ratio: float = 0.3, backend: str = "auto"
+                         ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+    """:func:`source_costs` of every candidate depth map ``depths`` [K, h, w] -> ``[K, M, h, w]``, and with
+    ``src_depths`` the sources' votes on each point as :func:`mvsa.classical_consistency.visibility_votes` counts
+    them (``agree``, ``against``: [K, h, w] int32) and ``hidden_all`` [K, h, w] bool, the points that no source
+    sees and at least one sees a surface in front of, nearer than ``far_ratio`` x their depth (None, None, None
+    without): one projection per candidate and source serves the colours, the occlusion test and the votes.
+    ``backend``: "auto" (the numba kernel of mvsa.classical_fused on CPU tensors where it is installed, else
+    PyTorch), "numba" or "torch"; they agree to float32 rounding."""
     A, b, unit = warp
-    safe = (torch.where(valid, depth, torch.full_like(depth, unit)).double() / unit).float()
-    p = safe[None, ..., None] * A + b[:, None, None, :]  # [M, h, w, 3]
-    z = p[..., 2]
-    uv = p[..., :2] / torch.where(z > 1e-9, z, torch.ones_like(z))[..., None]
-    warped, inside = sample_image(src_images, uv)  # [M, 3, h, w], [M, h, w]
-    diff = (warped - image[None]).abs().amax(1).clamp_max(truncation)  # [M, h, w]
-    diff = torch.where(inside & (z > 0), diff, torch.full_like(diff, float("nan")))
-    return torch.where(valid[None], diff, torch.full_like(diff, float("inf")))
+    fused = _fused_costs() if backend != "torch" and image.device.type == "cpu" else None
+    if backend == "numba" and fused is None:
+        raise RuntimeError("backend='numba' but numba is not installed or its kernel does not compile here")
+    if fused is not None:
+        return _visible_costs_numba(fused, image, src_images, warp, depths, truncation, src_depths, rel_tol, far_ratio)
+    clean = None
+    if src_depths is not None:
+        scale = torch.tensor([src_depths.shape[-1] / src_images.shape[-1], src_depths.shape[-2] / src_images.shape[-2]],
+                             dtype=A.dtype, device=A.device)
+        clean = torch.where(torch.isfinite(src_depths) & (src_depths > 0), src_depths, 0.0).to(A.dtype) / unit
+        agree = torch.zeros(depths.shape, dtype=torch.int32, device=depths.device)
+        against = torch.zeros_like(agree)
+        hidden_all = torch.zeros(depths.shape, dtype=torch.bool, device=depths.device)
+    costs = []
+    for k, depth in enumerate(depths):
+        valid = depth > 0
+        safe = (torch.where(valid, depth, torch.full_like(depth, unit)).double() / unit).float()
+        p = safe[None, ..., None] * A + b[:, None, None, :]  # [M, h, w, 3]
+        z = p[..., 2]
+        uv = p[..., :2] / torch.where(z > 1e-9, z, torch.ones_like(z))[..., None]
+        warped, inside = sample_image(src_images, uv)  # [M, 3, h, w], [M, h, w]
+        diff = (warped - image[None]).abs().amax(1).clamp_max(truncation)  # [M, h, w]
+        seen = inside & (z > 0)
+        if clean is not None:
+            measured, _ = sample_image(clean, uv * scale, mode="nearest")  # [M, h, w], in units of the warp
+            usable = seen & valid[None] & (measured > 0)
+            hidden = usable & (measured < (1.0 - rel_tol) * z)
+            hidden_far = usable & (measured < far_ratio * z)
+            seen = seen & ~hidden
+            agree[k] = (usable & ((measured - z).abs() < rel_tol * z)).sum(0, dtype=torch.int32)
+            against[k] = (usable & (measured > (1.0 + rel_tol) * z)).sum(0, dtype=torch.int32)
+        if clean is not None:
+            hidden_all[k] = ~seen.any(0) & hidden_far.any(0)
+        diff = torch.where(seen, diff, torch.full_like(diff, float("nan")))
+        costs.append(torch.where(valid[None], diff, torch.full_like(diff, float("inf"))))
+    if clean is None:
+        return torch.stack(costs), None, None, None
+    return torch.stack(costs), agree, against, hidden_all
+
+
+_FUSED: list = []
+
+
+def _fused_costs():
+    """mvsa.classical_fused.visible_costs when numba imports and compiles here, else None."""
+    if not _FUSED:
+        try:
+            import numpy as np
+
+            from mvsa.classical_fused import visible_costs
+
+            f32 = np.float32
+            visible_costs(np.zeros((3, 1, 1), f32), np.zeros((1, 3, 1, 1), f32), np.ones((1, 1, 1, 3), f32),
+                          np.zeros((1, 3), f32), np.ones((1, 1, 1), f32), np.zeros((1, 1, 1), f32), True, 0.08, 0.03, 0.5,
+                          np.empty((1, 1, 1, 1), f32), np.empty((1, 1, 1), np.int32), np.empty((1, 1, 1), np.int32),
+                          np.empty((1, 1, 1), np.bool_))  # compiles (or loads the cache) once
+            _FUSED.append(visible_costs)
+        except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch path
+            _FUSED.append(None)
+    return _FUSED[0]
+
+
+def _visible_costs_numba(kernel, image, src_images, warp, depths, truncation, src_depths, rel_tol, far_ratio):
+    A, b, unit = warp
+    num, h, w = depths.shape
+    num_src = src_images.shape[0]
+    scaled = torch.where(depths > 0, depths.double() / unit, torch.zeros_like(depths, dtype=torch.float64)).float()
+    votes = src_depths is not None
+    if votes:
+        clean = (torch.where(torch.isfinite(src_depths) & (src_depths > 0), src_depths, 0.0).double() / unit).float()
+    else:
+        clean = torch.zeros(num_src, 1, 1)
+    out = torch.empty(num, num_src, h, w, dtype=torch.float32)
+    agree = torch.empty(num, h, w, dtype=torch.int32)
+    against = torch.empty_like(agree)
+    hidden_all = torch.empty(num, h, w, dtype=torch.bool)
+    kernel(image.float().contiguous().numpy(), src_images.float().contiguous().numpy(), A.float().contiguous().numpy(),
+           b.float().contiguous().numpy(), scaled.contiguous().numpy(), clean.contiguous().numpy(), votes,
+           float(truncation), float(rel_tol), float(far_ratio), out.numpy(), agree.numpy(), against.numpy(),
+           hidden_all.numpy())
+    if not votes:
+        return out, None, None, None
+    return out, agree, against, hidden_all
 
 
 def colour_cost(per_source: torch.Tensor, truncation: float, top_k: int) -> torch.Tensor:

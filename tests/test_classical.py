@@ -294,6 +294,7 @@ def test_precompute_model_classical_writes_maps(tmp_path):
     assert index["settings"]["classical_oriented"] == [["horizontal", "vertical"], 0.8]
     assert index["settings"]["classical_contacts"] == [["horizontal"], 0.03, 8]
     assert index["settings"]["classical_facets"] == [0.003, 0.9, 1e-5]
+    assert index["settings"]["classical_second_stage"] == [True, 0.5, True, 0.3]
     depth = folder.load_depth("frame_00001")
     assert depth.shape == (48, 64) and (depth > 0).mean() > 0.9
     confidence = folder.load_confidence("frame_00001", depth.shape)
@@ -543,7 +544,7 @@ def test_the_sources_completions_vote_down_a_wrong_plane():
     voted = complete_depth(inputs, config)
     valid = truth > 0
     assert _tau(voted["depth"].double(), truth, valid) >= _tau(plain["depth"].double(), truth, valid)
-    off = complete_depth(inputs, ClassicalConfig(geometric_weight=0.0))
+    off = complete_depth(inputs, ClassicalConfig(geometric_weight=0.0, transferred_planes=False, occlusion_costs=False))
     assert torch.equal(off["depth"], plain["depth"])
 
 

@@ -390,6 +390,10 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
             settings["classical_contacts"] = [list(cfg.contact_planes), cfg.contact_threshold, cfg.min_contact_points]
         if hasattr(estimator.model, "frame_kwargs") and cfg.geometric_weight > 0:  # the sources' completions vote
             settings["classical_geometric"] = [cfg.geometric_weight, cfg.geometric_rel_tol]
+        if hasattr(estimator.model, "frame_kwargs") and (cfg.transferred_planes or cfg.occlusion_costs):
+            # the sources' completions also give planes and hide occluded sources' colours
+            settings["classical_second_stage"] = [cfg.transferred_planes, cfg.transfer_min_fraction, cfg.occlusion_costs,
+                                                  cfg.hidden_far_ratio]
     return settings
 
 
