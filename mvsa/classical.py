@@ -367,7 +367,8 @@ def second_stage(state: CompletionState, inputs: CompletionInputs, config: Class
     if config.transferred_planes:
         fit = transferred_planes(segments, inputs.K, inputs.world_T_cam, inputs.neighbour_completed,
                                  inputs.neighbour_completed_K, inputs.src_world_T_cam, config.plane_threshold,
-                                 config.hypotheses, config.min_plane_points, config.transfer_min_fraction,
+                                 # the sources' completions are planes already: most samples are all-inlier
+                                 max(1, config.hypotheses // 3), config.min_plane_points, config.transfer_min_fraction,
                                  torch.Generator().manual_seed(config.seed))
         offset = state.theta.shape[0]  # the new planes' ids follow the view's own: round * S + segment
         theta = torch.cat((state.theta, fit.theta))
