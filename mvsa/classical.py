@@ -38,7 +38,9 @@ confident only where the other views' own (independently completed) depths agree
 
 Conventions as ``mvsa/``: OpenCV cameras, ``world_T_cam``, K at the image's resolution with pixel
 centres at +0.5, z-depth in the units of the poses. Everything after the sweep runs on the device
-of the inputs in plain PyTorch.
+of the inputs in plain PyTorch; on CPU tensors the segments, the label growth and the per-source colour costs
+use the numba kernels of :mod:`mvsa.classical_fused` where numba is installed (the same labels, the same costs
+to float32 rounding).
 """
 
 from __future__ import annotations

@@ -103,8 +103,8 @@ def source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tuple[torc
 
     ``src_depths`` [M, hs, ws] (the sources' own depths on their images' grid, 0 = none): a source whose depth at
     the point is nearer than the point by more than ``rel_tol`` (relative) sees an occluder there, and its colour
-    says nothing about the point either (NaN), unless every source that has the point in view does (then all
-    keep their costs); :func:`visible_source_costs` also returns the sources' votes."""
+    says nothing about the point either (NaN); :func:`visible_source_costs` also returns the sources' votes and
+    the points hidden far behind in every source."""
     return visible_source_costs(image, src_images, warp, depth[None], truncation, src_depths, rel_tol)[0][0]
 
 
@@ -119,6 +119,8 @@ def visible_source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tu
     without): one projection per candidate and source serves the colours, the occlusion test and the votes.
     ``backend``: "auto" (the numba kernel of mvsa.classical_fused on CPU tensors where it is installed, else
     PyTorch), "numba" or "torch"; they agree to float32 rounding."""
+    if backend not in ("auto", "numba", "torch"):
+        raise ValueError(f"backend must be 'auto', 'numba' or 'torch', not {backend!r}")
     A, b, unit = warp
     fused = _fused_costs() if backend != "torch" and image.device.type == "cpu" else None
     if backend == "numba" and fused is None:

@@ -154,3 +154,5 @@ def test_numba_visible_costs_agree_with_pytorch():
         for a, b in zip(fast[1:], slow[1:]):
             assert float((a != b).float().mean()) < 1e-3
         assert bool(fast[3][3][truth > 0].float().mean() > 0.5)  # 4x too far: hidden far behind in every source
+    with pytest.raises(ValueError, match="backend"):
+        visible_source_costs(images[0], images[1:], warp, candidates, 0.08, backend="cuda")
