@@ -57,7 +57,7 @@ from mvsa.classical_consistency import seed_agreement, visibility_votes
 from mvsa.classical_contacts import contact_planes
 from mvsa.classical_ground import ground_normal, ground_sweep
 from mvsa.classical_planes import fit_planes, oriented_bases, plane_inverse_depth
-from mvsa.classical_select import (candidate_table, colour_cost, depth_warp, segment_costs, select_depth, source_costs,
+from mvsa.classical_select import (candidate_table, colour_cost, depth_warp, segment_costs, select_depth,
                                    visible_source_costs)
 from mvsa.classical_segments import (connected_components, neighbour_links, propagate_labels, relabel_small,
                                      split_flat_segments)
@@ -270,6 +270,14 @@ class CompletionState:
     cost_band: torch.Tensor  # [h, w] bool
 
 
+def _view_warp(inputs: CompletionInputs, sweep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
+    """The view's ``depth_warp`` to its sources, in units of the sweep's median depth (``sweep`` [h, w], the
+    candidates' last slot), so that both stages score candidates with the same float32 warp."""
+    h, w = sweep.shape
+    unit = float(sweep[sweep > 0].median()) if bool((sweep > 0).any()) else 1.0
+    return depth_warp(inputs.K, inputs.src_K, inputs.world_T_cam, inputs.src_world_T_cam, h, w, unit)
+
+
 def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> CompletionState:
     """Steps 2-4 of the module docstring up to the selection: segments, seeds, planes, candidates and their
     photometric costs."""
@@ -302,11 +310,10 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
         per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))
         slots += list(per_pixel.permute(2, 0, 1))
     sweep = (inputs.sweep_depth if inputs.fill_depth is None else inputs.fill_depth).double()
-    warp = depth_warp(inputs.K, inputs.src_K, inputs.world_T_cam, inputs.src_world_T_cam, h, w,
-                      float(sweep[sweep > 0].median()) if bool((sweep > 0).any()) else 1.0)
+    warp = _view_warp(inputs, sweep)
     depths = [plane_depth(planes) for planes in slots] + [sweep]
-    per_source = torch.stack([source_costs(inputs.image, inputs.src_images, warp, depth, config.cost_truncation)
-                              for depth in depths])  # [K, M, h, w]
+    per_source = visible_source_costs(inputs.image, inputs.src_images, warp, torch.stack(depths),
+                                      config.cost_truncation)[0]  # [K, M, h, w]
     costs = torch.stack([colour_cost(cost, config.cost_truncation, config.cost_top_k) for cost in per_source])  # [K, h, w]
     foreign = torch.stack([(planes >= 0) & (planes % num_segments != segments) for planes in slots]
                           + [torch.zeros_like(segments, dtype=torch.bool)])
@@ -391,9 +398,7 @@ def second_stage(state: CompletionState, inputs: CompletionInputs, config: Class
                        extra=before_sweep(state.extra, torch.zeros_like(state.extra[0])))
     if new_depth is None and not config.occlusion_costs:
         return work, None
-    sweep = state.depths[-1]
-    warp = depth_warp(inputs.K, inputs.src_K, inputs.world_T_cam, inputs.src_world_T_cam, h, w,
-                      float(sweep[sweep > 0].median()) if bool((sweep > 0).any()) else 1.0)
+    warp = _view_warp(inputs, state.depths[-1])
     if config.occlusion_costs:  # every slot again
         per_source, agree, against, hidden_all = visible_source_costs(
             inputs.image, inputs.src_images, warp, work.depths, config.cost_truncation, inputs.neighbour_completed,

@@ -153,7 +153,6 @@ def visible_source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tu
             seen = seen & ~hidden
             agree[k] = (usable & ((measured - z).abs() < rel_tol * z)).sum(0, dtype=torch.int32)
             against[k] = (usable & (measured > (1.0 + rel_tol) * z)).sum(0, dtype=torch.int32)
-        if clean is not None:
             hidden_all[k] = ~seen.any(0) & hidden_far.any(0)
         diff = torch.where(seen, diff, torch.full_like(diff, float("nan")))
         costs.append(torch.where(valid[None], diff, torch.full_like(diff, float("inf"))))
