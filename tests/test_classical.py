@@ -301,6 +301,28 @@ def test_precompute_model_classical_writes_maps(tmp_path):
     assert 0.0 < confidence.mean() < 1.0  # earned per pixel from the other views, not 1 by construction
 
 
+def test_precompute_classical_on_some_frames_sweeps_the_sources_sources(tmp_path):
+    """--frames 0: a source's own completion (the geometric check) sweeps that source's sources, which the run
+    did not select; they are looked up on demand (was a KeyError from deep inside the two-stage wrapper)."""
+    from mvsa_splat.captures.synthetic.synth import synthesize_capture
+    from mvsa_splat.precompute.maps_folder import MapsFolder
+    from mvsa_splat.precompute.run import PrecomputeConfig, run_precompute, select_all
+
+    root = tmp_path / "cap"
+    synthesize_capture(root, scene="room", views=8, width=64, height=48, points=50, colmap=False, texture="low")
+    config = PrecomputeConfig(data=root, model="classical", num_sources=2, num_threads=1, frames="0", progress=False)
+    summary = run_precompute(config)
+    assert summary.depth_computed == 1
+    from mvsa_splat.captures import load_capture
+
+    capture = load_capture(root, check_images=False)
+    poses = np.stack([f.world_T_cam for f in capture.frames])
+    ring = set(select_all(poses, [0], 2)[0])
+    assert set().union(*select_all(poses, sorted(ring), 2).values()) - ring - {0}  # the case this test is about
+    folder = MapsFolder.of_capture(root)
+    assert folder.has("depth", capture.frames[0].stem) and not folder.has("depth", capture.frames[1].stem)
+
+
 def test_sweep_seeds_points_that_only_two_sources_see():
     """Classical's sweep averages the best 2 sources: a face that only 2 of 4 sources see (the other two look
     away) still gets confident, right depths; the mean of the best 3 always carries an unseen source (-1)."""

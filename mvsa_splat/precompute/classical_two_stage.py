@@ -21,6 +21,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from typing import Callable
+
 from mvsa_splat.precompute.estimator import FrameLoader
 from mvsa_splat.precompute.feature_cache import FeatureCache
 
@@ -36,11 +38,15 @@ class TwoStageClassical:
     kind = "classical"
 
     def __init__(self, model, capture, poses: np.ndarray, frame_sources: dict[int, list[int]],
-                 references: list[int], resolution_hw: tuple[int, int], device) -> None:
+                 references: list[int], resolution_hw: tuple[int, int], device,
+                 select_sources: Callable[[int], list[int]] | None = None) -> None:
         self.model = model
         self.config = model.config
         self.poses = poses  # [N, 4, 4] world_T_cam
-        self.frame_sources = frame_sources  # sources of every frame that is a reference or a source
+        # sources of the frames swept or completed so far; with the geometric check a source's own completion
+        # sweeps *its* sources too, which a run over some frames (--frames) has not selected: looked up on demand
+        self.frame_sources = dict(frame_sources)
+        self.select_sources = select_sources
         self.references = set(references)  # frames that will be completed (their full sweep is kept until then)
         self.device = torch.device(device)
         # its own loader and cache: the depth phase's loader records each frame's full-size K when it
@@ -50,7 +56,7 @@ class TwoStageClassical:
         self.sweep_depths: dict[int, torch.Tensor] = {}  # frame -> sweep depth [hs, ws] (0 = none)
         self.geometric = self.config.geometric_weight > 0
         # frames that are some reference's source: with the geometric check each is completed on its own first
-        self.sourced = {s for r in references for s in frame_sources.get(r, [])} if self.geometric else set()
+        self.sourced = {s for r in references for s in self._sources(r)} if self.geometric else set()
         self.first_completions: dict[int, torch.Tensor] = {}  # frame -> its own completion [hc, wc] (stage 2a)
         # reference -> what its stage-2a call computed that the votes do not change (its fill sweep and its
         # completion state), so that stage 2b only re-selects
@@ -58,6 +64,13 @@ class TwoStageClassical:
 
     def predict(self, *args, **kwargs):
         return self.model.predict(*args, **kwargs)
+
+    def _sources(self, index: int) -> list[int]:
+        if index not in self.frame_sources:
+            if self.select_sources is None:
+                raise KeyError(f"frame {index} has no source list and no select_sources was given")
+            self.frame_sources[index] = list(self.select_sources(index))
+        return self.frame_sources[index]
 
     def _inputs(self, index: int, sources: list[int]):
         dev = self.device
@@ -73,7 +86,7 @@ class TwoStageClassical:
     def sweep_depth(self, index: int) -> torch.Tensor:
         """Frame ``index``'s seeding sweep depth [hs, ws], swept once with its own sources."""
         if index not in self.sweep_depths:
-            ref, src, K, pose, src_pose, src_K = self._inputs(index, self.frame_sources[index])
+            ref, src, K, pose, src_pose, src_K = self._inputs(index, self._sources(index))
             swept = self.model.sweep_views(ref, src, K, pose, src_pose, num_refinements=1, src_K=src_K)
             if index in self.references or index in self.sourced:
                 self.sweeps[index] = swept
@@ -88,7 +101,7 @@ class TwoStageClassical:
     def first_completion(self, index: int) -> torch.Tensor:
         """Frame ``index`` completed with its own sources and their sweeps (stage 2a): depth [hc, wc]."""
         if index not in self.first_completions:
-            sources = self.frame_sources[index]
+            sources = self._sources(index)
             neighbours = torch.stack([self.sweep_depth(s) for s in sources])[None].to(self.device)
             self.sweep_depth(index)
             swept = self.sweeps.get(index)

@@ -276,10 +276,8 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         if estimator.kind == "classical" and model is None:  # two-stage: seeds checked against the sources' sweeps
             from mvsa_splat.precompute.classical_two_stage import TwoStageClassical
 
-            sourced = sorted({s for i in selected for s in sources[i]} - set(selected))
-            estimator.model = TwoStageClassical(estimator.model, capture, poses,
-                                                {**sources, **select_all(poses, sourced, config.num_sources)},
-                                                selected, resolution_hw, device)
+            estimator.model = TwoStageClassical(estimator.model, capture, poses, sources, selected, resolution_hw,
+                                                device, source_selector(poses, config.num_sources))
         settings = _settings(config, estimator, resolution_hw, poses, frames, stems)
         digest = settings_hash(settings)
         with writer_lock(maps, rank):
@@ -345,13 +343,19 @@ def output_folder(config: PrecomputeConfig) -> pio.MapsFolder:
     return pio.MapsFolder.of_capture(data.parent if data.is_file() else data)
 
 
-def select_all(poses: np.ndarray, selected: list[int], num_sources: int) -> dict[int, list[int]]:
-    """Scale-free sources of every selected frame (the capture's baseline estimated once)."""
+def source_selector(poses: np.ndarray, num_sources: int):
+    """``index -> its scale-free sources`` (the capture's baseline estimated once)."""
     from mvsa.frames import select_sources, translation_unit
 
     scale = translation_unit(poses)
-    return {i: [int(s) for s in select_sources(poses, i, num_sources=num_sources, mode="scale_free",
-                                               translation_scale=scale)] for i in selected}
+    return lambda i: [int(s) for s in select_sources(poses, i, num_sources=num_sources, mode="scale_free",
+                                                     translation_scale=scale)]
+
+
+def select_all(poses: np.ndarray, selected: list[int], num_sources: int) -> dict[int, list[int]]:
+    """Scale-free sources of every selected frame."""
+    select = source_selector(poses, num_sources)
+    return {i: select(i) for i in selected}
 
 
 def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames, stems) -> dict:
