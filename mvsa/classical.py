@@ -56,7 +56,7 @@ from mvsa.classical_config import ClassicalConfig
 from mvsa.classical_consistency import seed_agreement, visibility_votes
 from mvsa.classical_contacts import contact_planes
 from mvsa.classical_ground import ground_normal, ground_sweep
-from mvsa.classical_planes import fit_planes, oriented_bases, plane_inverse_depth
+from mvsa.classical_planes import fit_planes, oriented_bases, plane_inverse_depth, segment_planes
 from mvsa.classical_select import (candidate_table, colour_cost, depth_warp, segment_costs, select_depth,
                                    visible_source_costs)
 from mvsa.classical_segments import (connected_components, neighbour_links, propagate_labels, relabel_small,
@@ -287,11 +287,16 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     segments = layers[1]
     band = near_edge(inputs.image, config, layers=layers)
     confident = (inputs.sweep_score >= config.confident_score) & band
+    interior = torch.zeros_like(confident)
+    if config.interior_seed_distance > 0:
+        interior = ~near_edge(inputs.image, config, config.interior_seed_distance, layers)
+        interior &= inputs.sweep_score >= config.interior_seed_score
     if inputs.neighbour_depths is not None and config.seed_min_agree > 0:
         # a seed the other views' own sweeps do not confirm is dropped (occluder depths beside edges)
         agree = seed_agreement(inputs.sweep_depth, inputs.K, inputs.world_T_cam, inputs.neighbour_depths,
-                               inputs.neighbour_K, inputs.src_world_T_cam, config.seed_rel_tol, mask=confident)
+                               inputs.neighbour_K, inputs.src_world_T_cam, config.seed_rel_tol, mask=confident | interior)
         confident &= agree >= config.seed_min_agree
+        interior &= agree >= config.seed_min_agree
     theta, support, propagated = planar_prior(rays, segments, inputs.sweep_depth, confident, config, inputs.down)
     lo, hi = inputs.depth_range
 
@@ -309,6 +314,14 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
         per_pixel = table[segments.clamp_min(0)]  # [h, w, C]
         per_pixel = torch.where((segments >= 0)[..., None], per_pixel, torch.full_like(per_pixel, -1))
         slots += list(per_pixel.permute(2, 0, 1))
+    if config.interior_seed_distance > 0 and bool(interior.any()):
+        # one more slot: each segment's plane of its interior seeds (ids after the view's own planes)
+        fit = segment_planes(rays, segments, inputs.sweep_depth, interior, config.plane_threshold, config.hypotheses,
+                             config.min_plane_points, config.behind_weight, torch.Generator().manual_seed(config.seed + 1))
+        safe = segments.clamp_min(0)
+        planned = (segments >= 0) & (fit.support[safe] > 0)
+        slots.append(torch.where(planned, theta.shape[0] + safe, torch.full_like(segments, -1)))
+        theta = torch.cat((theta, fit.theta))
     sweep = (inputs.sweep_depth if inputs.fill_depth is None else inputs.fill_depth).double()
     warp = _view_warp(inputs, sweep)
     depths = [plane_depth(planes) for planes in slots] + [sweep]

@@ -81,6 +81,19 @@ class ClassicalConfig:
     Room/none 12 views 320x240, frames 0/4/8: pixels within 3 % with 1 px 58.6 %, with 2 px 49.0 % (best plane
     per segment 61.0 vs 59.3 %), but with 1 px a planted wrong edge depth keeps its value on 45 % of its pixels
     (29 % with 2 px; tests/test_classical.py), and 1 px is not measured on the other scenes yet."""
+    interior_seed_distance: int = 8
+    """Confident pixels further than this many completion pixels from every edge fit one more plane per segment,
+    a candidate of the selection that no pixel takes by propagation (0 = none). There the sweep's window sees only
+    the face's own faint texture, not the edge (``seed_band``), so on a faint street or floor its depths are right
+    where the edge seeds are not (a road through the focus of expansion: its edges lie along the epipolar lines).
+    They fit their own plane rather than joining the edge seeds' fits: a faint periodic texture (bricks) matches a
+    period off in every view and would pull the face's own planes. Outdoor/low frames 10 / 20 (one frame's
+    selection): 33.0 / 37.0 -> 61.9 / 67.5 %; room/low 82.6 / 80.5 -> 82.6 / 80.5 %; joining the edge seeds' fits
+    instead: room/low frame 20 80.5 -> 75.4 %."""
+    interior_seed_score: float = 0.3
+    """The sweep score an interior pixel needs to fit that plane (the seeds' own ``confident_score`` left the
+    faint road with too few points: outdoor/low frame 10 33.2 vs 61.9 %); it must also agree with
+    ``seed_min_agree`` sources' own sweeps, as the edge seeds."""
     cost_band: int = 2
     """The selection's segment cost is averaged over the pixels within this many completion pixels of an
     image edge (where a wrong plane moves the face's outline off the face in the other views)."""

@@ -24,7 +24,7 @@ import torch
 
 from mvsa.planesweep import PlaneSweepInputError
 
-__all__ = ["PlaneFit", "fit_planes", "oriented_bases", "plane_inverse_depth"]
+__all__ = ["PlaneFit", "fit_planes", "oriented_bases", "plane_inverse_depth", "segment_planes"]
 
 
 @dataclass
@@ -132,6 +132,28 @@ def fit_planes(
     support = torch.where(support >= min_points, support, torch.zeros_like(support))
     inlier = inlier & (support[group] > 0)
     return PlaneFit(theta=theta @ basis.T, support=support, inlier=inlier)
+
+
+def segment_planes(
+    rays: torch.Tensor,  # [h, w, 3] z = 1 camera rays
+    segments: torch.Tensor,  # [h, w] long segment id (-1 = none)
+    depth: torch.Tensor,  # [h, w] (0 = none)
+    points: torch.Tensor,  # [h, w] bool: the pixels that take part
+    threshold: float = 0.01,
+    hypotheses: int = 96,
+    min_points: int = 12,
+    behind_weight: float = 0.0,
+    generator: torch.Generator | None = None,
+) -> PlaneFit:
+    """One RANSAC plane per segment of the depths at ``points`` (:func:`fit_planes` on the pixels' rays); theta
+    [S, 3] and support [S] for S = ``segments.max() + 1`` segments, ``inlier`` over the points taken, row-major."""
+    num_segments = max(int(segments.max()) + 1, 1) if segments.numel() else 1
+    points = points & (segments >= 0) & (depth > 0) & torch.isfinite(depth)
+    index = points.flatten().nonzero().squeeze(1)
+    x, y = rays[..., 0].flatten()[index], rays[..., 1].flatten()[index]
+    rho = 1.0 / depth.flatten()[index].double()
+    return fit_planes(segments.flatten()[index], x, y, rho, num_segments, threshold, hypotheses, min_points,
+                      generator=generator, behind_weight=behind_weight)
 
 
 def oriented_bases(down: torch.Tensor | None, kinds: tuple[str, ...], setting: str = "oriented_planes"

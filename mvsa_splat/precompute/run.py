@@ -388,6 +388,8 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         settings["classical_selection"] = [cfg.segment_sources, cfg.edge_span_threshold]
         # the flat-segment cut and the seeding sweep's NCC variance floor (1e-4 before it) change the seeds
         settings["classical_facets"] = [cfg.flat_edge_threshold, cfg.flat_split_cover, cfg.sweep.variance_eps]
+        if cfg.interior_seed_distance > 0:  # one more plane per segment, of the depths far from its edges
+            settings["classical_interior"] = [cfg.interior_seed_distance, cfg.interior_seed_score]
         if cfg.oriented_planes:  # horizontal and vertical plane candidates
             settings["classical_oriented"] = [list(cfg.oriented_planes), cfg.oriented_support_ratio]
         if cfg.contact_planes:  # planes through the lines where faces meet
