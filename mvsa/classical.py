@@ -19,8 +19,9 @@ edges with planar priors, in the spirit of ACMP's planar priors from confident p
    plane of the geodesically nearest inlier of its segment), and the segment's best horizontal and best
    vertical plane (``oriented_planes``: "down" from the upright cameras, as the ground sweep), and the horizontal
    plane through its longest contact line with a neighbour's plane (``contact_planes``, :mod:`mvsa.classical_contacts`:
-   a floor through a wall's bottom line, which a sideways camera cannot measure itself). A planted wrong
-   confident point is an outlier of its face's plane and does not spread;
+   a floor through a wall's bottom line, which a sideways camera cannot measure itself), and the plane of the
+   sweep's depths far inside the face (``interior_seed_distance``: a faint road whose edges run along the
+   epipolar lines). A planted wrong confident point is an outlier of its face's plane and does not spread;
 4. **re-scoring** (:mod:`mvsa.classical_select`): each pixel chooses among its segment's planes,
    its neighbours' planes (all of them, each neighbour's first plane first) and the sweep's depth by a multi-view
    photometric cost aggregated over the segment's edge band (per source, then the best half of the sources)
