@@ -18,10 +18,10 @@ source frame, and still one sweep per frame.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 import torch
-
-from typing import Callable
 
 from mvsa_splat.precompute.estimator import FrameLoader
 from mvsa_splat.precompute.feature_cache import FeatureCache
