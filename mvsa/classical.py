@@ -57,7 +57,8 @@ from mvsa.classical_config import ClassicalConfig
 from mvsa.classical_consistency import seed_agreement, visibility_votes
 from mvsa.classical_contacts import contact_planes
 from mvsa.classical_ground import ground_normal, ground_sweep
-from mvsa.classical_planes import fit_planes, oriented_bases, plane_inverse_depth, segment_planes
+from mvsa.classical_planes import (fit_planes, oriented_bases, plane_inverse_depth, segment_planes,
+                                   segment_points)
 from mvsa.classical_select import (candidate_table, colour_cost, depth_warp, segment_costs, select_depth,
                                    visible_source_costs)
 from mvsa.classical_segments import (connected_components, neighbour_links, propagate_labels, relabel_small,
@@ -136,7 +137,12 @@ def near_edge(image: torch.Tensor, config: ClassicalConfig, band: int | None = N
               layers: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
     """[h, w] bool: within ``band`` (default ``seed_band``) pixels of a colour step of at least ``edge_threshold``
     or (with ``layers``, :func:`segment_layers`' pair) of a flat-segment cut."""
-    band = config.seed_band if band is None else band
+    return _dilate(_edge_pixels(image, config, layers), config.seed_band if band is None else band)
+
+
+def _edge_pixels(image: torch.Tensor, config: ClassicalConfig,
+                 layers: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """[h, w] bool: the pixels on either side of a colour step or a flat-segment cut (:func:`near_edge` with no band)."""
     right, down = neighbour_links(image, config.edge_threshold, 0.0)
     if layers is not None:
         coarse, segments = layers
@@ -148,8 +154,12 @@ def near_edge(image: torch.Tensor, config: ClassicalConfig, band: int | None = N
     edge[:, :-1] |= ~right
     edge[1:] |= ~down
     edge[:-1] |= ~down
-    size = 2 * band + 1
-    return F.max_pool2d(edge[None, None].float(), size, stride=1, padding=band)[0, 0] > 0
+    return edge
+
+
+def _dilate(mask: torch.Tensor, band: int) -> torch.Tensor:
+    """[h, w] bool: within ``band`` pixels (Chebyshev) of a True pixel of ``mask``."""
+    return F.max_pool2d(mask[None, None].float(), 2 * band + 1, stride=1, padding=band)[0, 0] > 0
 
 
 def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor, confident: torch.Tensor,
@@ -170,11 +180,7 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
     seeds = torch.full(segments.shape, -1, dtype=torch.long, device=device)
     if num_segments == 0:
         return torch.zeros(0, 3, dtype=torch.float64, device=device), torch.zeros(0, dtype=torch.long, device=device), seeds
-    points = confident & (segments >= 0) & (depth > 0) & torch.isfinite(depth)
-    index = points.flatten().nonzero().squeeze(1)  # [N] pixel index of each point
-    group = segments.flatten()[index]
-    x, y = rays[..., 0].flatten()[index], rays[..., 1].flatten()[index]
-    rho = 1.0 / depth.flatten()[index].double()
+    index, group, x, y, rho = segment_points(rays, segments, depth, confident)  # index: [N] pixel of each point
     per_segment = torch.bincount(group, minlength=num_segments)
     generator = torch.Generator().manual_seed(config.seed)
     thetas, supports, remaining = [], [], torch.ones_like(group, dtype=torch.bool)
@@ -286,12 +292,12 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     rays = camera_rays(inputs.K.double(), h, w)  # [h, w, 3], z = 1
     layers = segment_layers(inputs.image, config)
     segments = layers[1]
-    band = near_edge(inputs.image, config, layers=layers)
+    edges = _edge_pixels(inputs.image, config, layers)  # one edge map for the seed, interior and cost bands
+    band = _dilate(edges, config.seed_band)
     confident = (inputs.sweep_score >= config.confident_score) & band
     interior = torch.zeros_like(confident)
     if config.interior_seed_distance > 0:
-        interior = ~near_edge(inputs.image, config, config.interior_seed_distance, layers)
-        interior &= inputs.sweep_score >= config.interior_seed_score
+        interior = ~_dilate(edges, config.interior_seed_distance) & (inputs.sweep_score >= config.interior_seed_score)
     if inputs.neighbour_depths is not None and config.seed_min_agree > 0:
         # a seed the other views' own sweeps do not confirm is dropped (occluder depths beside edges)
         agree = seed_agreement(inputs.sweep_depth, inputs.K, inputs.world_T_cam, inputs.neighbour_depths,
@@ -331,7 +337,7 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
     costs = torch.stack([colour_cost(cost, config.cost_truncation, config.cost_top_k) for cost in per_source])  # [K, h, w]
     foreign = torch.stack([(planes >= 0) & (planes % num_segments != segments) for planes in slots]
                           + [torch.zeros_like(segments, dtype=torch.bool)])
-    cost_band = band if config.cost_band == config.seed_band else near_edge(inputs.image, config, config.cost_band, layers)
+    cost_band = band if config.cost_band == config.seed_band else _dilate(edges, config.cost_band)
     segment_cost = None
     if config.segment_sources < 1.0:
         segment_cost = segment_costs(per_source, segments, cost_band, config.cost_truncation, config.segment_sources)

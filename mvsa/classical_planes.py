@@ -24,7 +24,7 @@ import torch
 
 from mvsa.planesweep import PlaneSweepInputError
 
-__all__ = ["PlaneFit", "fit_planes", "oriented_bases", "plane_inverse_depth", "segment_planes"]
+__all__ = ["PlaneFit", "fit_planes", "oriented_bases", "plane_inverse_depth", "segment_planes", "segment_points"]
 
 
 @dataclass
@@ -148,12 +148,20 @@ def segment_planes(
     """One RANSAC plane per segment of the depths at ``points`` (:func:`fit_planes` on the pixels' rays); theta
     [S, 3] and support [S] for S = ``segments.max() + 1`` segments, ``inlier`` over the points taken, row-major."""
     num_segments = max(int(segments.max()) + 1, 1) if segments.numel() else 1
-    points = points & (segments >= 0) & (depth > 0) & torch.isfinite(depth)
-    index = points.flatten().nonzero().squeeze(1)
-    x, y = rays[..., 0].flatten()[index], rays[..., 1].flatten()[index]
-    rho = 1.0 / depth.flatten()[index].double()
-    return fit_planes(segments.flatten()[index], x, y, rho, num_segments, threshold, hypotheses, min_points,
+    _, group, x, y, rho = segment_points(rays, segments, depth, points)
+    return fit_planes(group, x, y, rho, num_segments, threshold, hypotheses, min_points,
                       generator=generator, behind_weight=behind_weight)
+
+
+def segment_points(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor, points: torch.Tensor
+                   ) -> tuple[torch.Tensor, ...]:
+    """The usable points of ``points`` [h, w] bool (in a segment, finite depth > 0), row-major, as the inputs of
+    :func:`fit_planes`: pixel index [N], segment [N], x, y [N] (``rays`` [h, w, 3], z = 1) and inverse depth
+    rho [N] float64."""
+    points = points & (segments >= 0) & (depth > 0) & torch.isfinite(depth)
+    index = points.flatten().nonzero().squeeze(1)  # [N] pixel index of each point
+    x, y = rays[..., 0].flatten()[index], rays[..., 1].flatten()[index]
+    return index, segments.flatten()[index], x, y, 1.0 / depth.flatten()[index].double()
 
 
 def oriented_bases(down: torch.Tensor | None, kinds: tuple[str, ...], setting: str = "oriented_planes"

@@ -306,7 +306,7 @@ def test_precompute_classical_on_some_frames_sweeps_the_sources_sources(tmp_path
     did not select; they are looked up on demand (was a KeyError from deep inside the two-stage wrapper)."""
     from mvsa_splat.captures.synthetic.synth import synthesize_capture
     from mvsa_splat.precompute.maps_folder import MapsFolder
-    from mvsa_splat.precompute.run import PrecomputeConfig, run_precompute, select_all
+    from mvsa_splat.precompute.run import PrecomputeConfig, run_precompute, source_selector
 
     root = tmp_path / "cap"
     synthesize_capture(root, scene="room", views=8, width=64, height=48, points=50, colmap=False, texture="low")
@@ -317,8 +317,9 @@ def test_precompute_classical_on_some_frames_sweeps_the_sources_sources(tmp_path
 
     capture = load_capture(root, check_images=False)
     poses = np.stack([f.world_T_cam for f in capture.frames])
-    ring = set(select_all(poses, [0], 2)[0])
-    assert set().union(*select_all(poses, sorted(ring), 2).values()) - ring - {0}  # the case this test is about
+    select = source_selector(poses, 2)
+    ring = set(select(0))
+    assert set().union(*(select(s) for s in ring)) - ring - {0}  # the case this test is about
     folder = MapsFolder.of_capture(root)
     assert folder.has("depth", capture.frames[0].stem) and not folder.has("depth", capture.frames[1].stem)
 

@@ -39,12 +39,13 @@ class TwoStageClassical:
 
     def __init__(self, model, capture, poses: np.ndarray, frame_sources: dict[int, list[int]],
                  references: list[int], resolution_hw: tuple[int, int], device,
-                 select_sources: Callable[[int], list[int]] | None = None) -> None:
+                 select_sources: Callable[[int], list[int]]) -> None:
         self.model = model
         self.config = model.config
         self.poses = poses  # [N, 4, 4] world_T_cam
-        # sources of the frames swept or completed so far; with the geometric check a source's own completion
-        # sweeps *its* sources too, which a run over some frames (--frames) has not selected: looked up on demand
+        # sources of the references (the estimator's own lists) and of the frames swept or completed so far: with
+        # the geometric check a source's own completion sweeps *its* sources too, which a run over some frames
+        # (--frames) has not selected, so those are looked up on demand (``select_sources``)
         self.frame_sources = dict(frame_sources)
         self.select_sources = select_sources
         self.references = set(references)  # frames that will be completed (their full sweep is kept until then)
@@ -67,8 +68,6 @@ class TwoStageClassical:
 
     def _sources(self, index: int) -> list[int]:
         if index not in self.frame_sources:
-            if self.select_sources is None:
-                raise KeyError(f"frame {index} has no source list and no select_sources was given")
             self.frame_sources[index] = list(self.select_sources(index))
         return self.frame_sources[index]
 

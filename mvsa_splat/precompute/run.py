@@ -265,7 +265,8 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
         max_pixels = budget_pixels(config, frames[0])
         resolution_hw = model_resolution((frames[0].width, frames[0].height), budget_text(config), max_pixels,
                                          config.keep_aspect, size_multiple(config.model))
-        sources = select_all(poses, selected, config.num_sources)
+        select = source_selector(poses, config.num_sources)
+        sources = {i: select(i) for i in selected}
         cache = FeatureCache(config.cache_mb * 2**20)
         device = dist_utils.rank_device(config.device, rank)
         precision, why = resolve_precision(config.precision, device, config.model)
@@ -277,7 +278,7 @@ def run_precompute(config: PrecomputeConfig, model=None, model_info: dict | None
             from mvsa_splat.precompute.classical_two_stage import TwoStageClassical
 
             estimator.model = TwoStageClassical(estimator.model, capture, poses, sources, selected, resolution_hw,
-                                                device, source_selector(poses, config.num_sources))
+                                                device, select)
         settings = _settings(config, estimator, resolution_hw, poses, frames, stems)
         digest = settings_hash(settings)
         with writer_lock(maps, rank):
@@ -350,12 +351,6 @@ def source_selector(poses: np.ndarray, num_sources: int):
     scale = translation_unit(poses)
     return lambda i: [int(s) for s in select_sources(poses, i, num_sources=num_sources, mode="scale_free",
                                                      translation_scale=scale)]
-
-
-def select_all(poses: np.ndarray, selected: list[int], num_sources: int) -> dict[int, list[int]]:
-    """Scale-free sources of every selected frame."""
-    select = source_selector(poses, num_sources)
-    return {i: select(i) for i in selected}
 
 
 def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames, stems) -> dict:
