@@ -224,7 +224,8 @@ def planar_prior(rays: torch.Tensor, segments: torch.Tensor, depth: torch.Tensor
     if contact_bases:  # candidates only, after the oriented rounds (mvsa.classical_contacts)
         free = torch.cat(thetas[:config.planes_per_segment])
         for theta, support in contact_planes(rays, segments, planes, free, contact_bases, config.contact_threshold,
-                                             config.min_contact_points, max(1, config.hypotheses // 3), generator):
+                                             config.min_contact_points, max(1, config.hypotheses // 3), generator,
+                                             config.contact_parallel_angle):
             thetas.append(theta)
             supports.append(support)
     return torch.cat(thetas), torch.cat(supports), planes

@@ -147,6 +147,15 @@ class ClassicalConfig:
     contact_threshold: float = 0.03
     """Relative inverse-depth residual of a contact line's points to its plane: they lie between the two faces'
     pixel centres, up to a pixel off the true line (at 96x72 and 3 m, a pixel is 2.7 % of a floor's depth)."""
+    contact_parallel_angle: float = 10.0
+    """No contact plane of an orientation comes from a neighbour whose plane is within this many degrees of that
+    orientation itself (0 = off): a horizontal plane through the rim of a table top is the table top's plane,
+    which the segment already has as a neighbour's candidate (with ``neighbour_penalty``); as the segment's own
+    contact plane it had no penalty, and the objects' backdrop above the table took it (objects/none frame 0:
+    40 % of the backdrop from that round, 5 % of it right; 1.4 % with the test). 40 views 640x480, off -> 10:
+    tau room none / low 89.7 / 88.8 -> 90.0 / 88.8, objects 67.6 / 65.3 -> 68.2 / 65.4, outdoor 18.0 / 66.0 -> 18.1 /
+    66.1 %; at c >= 0.5 objects 94.5 / 85.2 -> 95.0 / 87.6 % (coverage 58.2 / 65.1 -> 57.9 / 63.5 %); objects/none
+    abs-rel 17.1 -> 19.7 %; full texture within 0.1 point."""
     min_contact_points: int = 8
     """... a contact line needs this many boundary pixels on the fitted plane (they are points of the neighbour's
     plane, not noisy seeds, so fewer than ``min_plane_points`` do)."""

@@ -15,6 +15,8 @@ wrong (a floor at the table's height); like every candidate it has to win the se
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -64,14 +66,18 @@ def boundary_points(rays: torch.Tensor, segments: torch.Tensor, planes: torch.Te
 
 def contact_planes(rays: torch.Tensor, segments: torch.Tensor, planes: torch.Tensor, theta: torch.Tensor,
                    bases: list[torch.Tensor], threshold: float, min_points: int, hypotheses: int,
-                   generator: torch.Generator | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+                   generator: torch.Generator | None = None, parallel_angle: float = 0.0
+                   ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Per basis (orientation, [3, k]): the plane of that orientation through each segment's longest consistent
     contact line with a neighbour's plane (:func:`boundary_points`; ``planes`` [h, w] are the plane ids into
     ``theta`` [P, 3] of the neighbours' pixels), as (theta [S, 3] float64, support [S] long, 0 = none).
 
     The support is the number of the pair's boundary points within ``threshold`` (relative inverse depth) of
     the fitted plane. None where it is below ``min_points`` or half the pair's points (a horizontal plane
-    crosses a vertical corner line too, at one height), or where the fit gives back the neighbour's own plane."""
+    crosses a vertical corner line too, at one height), or where the fit gives back the neighbour's own plane,
+    or where the neighbour's plane is itself within ``parallel_angle`` degrees of that orientation (0 = no such
+    test): the fit is then that plane again up to its noise, which the segment has as a neighbour's candidate
+    already, and across an occluding edge it is wrong (a floor or backdrop beside a table top)."""
     device = segments.device
     num_segments = int(segments.max()) + 1 if segments.numel() and int(segments.max()) >= 0 else 0
     if num_segments == 0:
@@ -81,12 +87,16 @@ def contact_planes(rays: torch.Tensor, segments: torch.Tensor, planes: torch.Ten
     owner = pairs // max(theta.shape[0], 1)  # [G] the segment A of each pair
     points = torch.bincount(group, minlength=len(pairs))  # [G]
     neighbour = theta[pairs % max(theta.shape[0], 1)]  # [G, 3]
+    normal = neighbour / neighbour.norm(dim=1, keepdim=True).clamp_min(1e-30)  # theta = normal / distance
     out = []
     for basis in bases:
+        # |cos| of the angle between the neighbour's normal and the orientation's normals (the basis' span)
+        along = (normal @ basis.to(normal)).norm(dim=1)  # [G]
+        parallel = along > (math.cos(math.radians(parallel_angle)) if parallel_angle > 0 else math.inf)  # 0: none
         fit = fit_planes(group, x, y, rho, len(pairs), threshold, hypotheses, min_points, generator=generator,
                          basis=basis)
         same = F.cosine_similarity(fit.theta, neighbour, dim=1) > 0.9999
-        support = torch.where(same | (fit.support < 0.5 * points), torch.zeros_like(fit.support), fit.support)
+        support = torch.where(same | parallel | (fit.support < 0.5 * points), torch.zeros_like(fit.support), fit.support)
         # each segment's best-supported pair; ties go to the first pair
         best = torch.zeros(num_segments, dtype=support.dtype, device=device).scatter_reduce(
             0, owner, support, reduce="amax", include_self=True)

@@ -292,7 +292,7 @@ def test_precompute_model_classical_writes_maps(tmp_path):
     # weights-free: the capture's own 64x48 (sides multiples of 8), not a 32-multiple that resamples it
     assert index["settings"]["model_resolution_hw"] == [48, 64]
     assert index["settings"]["classical_oriented"] == [["horizontal", "vertical"], 0.8]
-    assert index["settings"]["classical_contacts"] == [["horizontal"], 0.03, 8]
+    assert index["settings"]["classical_contacts"] == [["horizontal"], 0.03, 8, 10.0]
     assert index["settings"]["classical_facets"] == [0.003, 0.9, 1e-5]
     assert index["settings"]["classical_second_stage"] == [True, 0.5, True, 0.3]
     depth = folder.load_depth("frame_00001")

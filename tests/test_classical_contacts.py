@@ -54,6 +54,40 @@ def test_contact_planes_pass_through_the_shared_line_and_skip_vertical_corners()
     np.testing.assert_allclose(horizontal37[0].numpy(), horizontal[0].numpy() / 37.0, rtol=1e-9)
 
 
+
+def test_no_contact_plane_from_a_neighbour_of_that_orientation():
+    """A backdrop (segment 1, the wall y = 2, no plane) seen above a table top (segment 0, z = 0.7 for y < 1, its
+    plane tilted by 3 degrees as a noisy fit is): the horizontal plane through the table's rim is the table's own
+    plane again, wrong for the backdrop across that occluding edge; with ``parallel_angle`` it is no candidate,
+    while a floor's contact plane with a wall (the wall is vertical) is kept."""
+    pose = look_at(np.array([0.0, -1.5, 1.5]), np.array([0.0, 1.5, 0.7]))
+    h, w = 160, 200
+    K = torch.tensor([[180.0, 0, w / 2], [0, 180.0, h / 2], [0, 0, 1]], dtype=torch.float64)
+    rays = camera_rays(K, h, w)
+    tilt = np.radians(3.0)
+    table = _plane_theta(pose, [0, np.sin(tilt), np.cos(tilt)], 0.7 * np.cos(tilt))
+    wall = _plane_theta(pose, [0, 1, 0], 2.0)
+    rho_table, rho_wall = (torch.einsum("k,hwk->hw", t, rays) for t in (table, wall))
+    R, t = pose[:3, :3], pose[:3, 3]
+    world_y = t[1] + torch.einsum("k,hwk->hw", torch.from_numpy(R[1]), rays) / rho_table.clamp_min(1e-12)
+    on_table = (rho_table > 0) & (world_y < 1.0)
+    segments = torch.where(on_table, 0, 1)
+    assert int(on_table.sum()) > 2000 and int((~on_table).sum()) > 2000 and bool((rho_wall > 0).all())
+    planes = torch.where(segments == 0, 0, -1)
+    theta = torch.stack([table, wall])
+    down = torch.from_numpy(pose[:3, :3].T @ np.array([0.0, 0.0, -1.0]))
+    bases = oriented_bases(down, ("horizontal",))
+    ((_, without),) = contact_planes(rays, segments, planes, theta, bases, 0.03, 8, 32, torch.Generator().manual_seed(0))
+    ((_, with_test),) = contact_planes(rays, segments, planes, theta, bases, 0.03, 8, 32,
+                                       torch.Generator().manual_seed(0), parallel_angle=10.0)
+    assert int(without[1]) > 12 and int(with_test[1]) == 0
+    # the floor below a wall keeps its contact plane: the wall's normal is 90 degrees from the horizontal's
+    segments = torch.where(on_table, 0, 1)
+    planes = torch.where(segments == 1, 1, -1)
+    ((_, floor_support),) = contact_planes(rays, segments, planes, theta, bases, 0.03, 8, 32,
+                                           torch.Generator().manual_seed(0), parallel_angle=10.0)
+    assert int(floor_support[0]) > 12
+
 def _wall_and_floor_scene():
     b = SceneBuilder()
     b.quad([-4, 3, 0], [4, 3, 0], [4, 3, 3], [-4, 3, 3], b.material("plaster_blue", 1.0))  # back wall, facing -y

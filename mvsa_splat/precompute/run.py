@@ -388,7 +388,8 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         if cfg.oriented_planes:  # horizontal and vertical plane candidates
             settings["classical_oriented"] = [list(cfg.oriented_planes), cfg.oriented_support_ratio]
         if cfg.contact_planes:  # planes through the lines where faces meet
-            settings["classical_contacts"] = [list(cfg.contact_planes), cfg.contact_threshold, cfg.min_contact_points]
+            settings["classical_contacts"] = [list(cfg.contact_planes), cfg.contact_threshold, cfg.min_contact_points,
+                                              cfg.contact_parallel_angle]  # maps before the parallel test differ
         if hasattr(estimator.model, "frame_kwargs") and cfg.geometric_weight > 0:  # the sources' completions vote
             settings["classical_geometric"] = [cfg.geometric_weight, cfg.geometric_rel_tol]
         if hasattr(estimator.model, "frame_kwargs") and (cfg.transferred_planes or cfg.occlusion_costs):
