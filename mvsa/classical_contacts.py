@@ -96,7 +96,8 @@ def contact_planes(rays: torch.Tensor, segments: torch.Tensor, planes: torch.Ten
         fit = fit_planes(group, x, y, rho, len(pairs), threshold, hypotheses, min_points, generator=generator,
                          basis=basis)
         same = F.cosine_similarity(fit.theta, neighbour, dim=1) > 0.9999
-        support = torch.where(same | parallel | (fit.support < 0.5 * points), torch.zeros_like(fit.support), fit.support)
+        dropped = same | parallel | (fit.support < 0.5 * points)
+        support = torch.where(dropped, torch.zeros_like(fit.support), fit.support)
         # each segment's best-supported pair; ties go to the first pair
         best = torch.zeros(num_segments, dtype=support.dtype, device=device).scatter_reduce(
             0, owner, support, reduce="amax", include_self=True)

@@ -54,7 +54,6 @@ def test_contact_planes_pass_through_the_shared_line_and_skip_vertical_corners()
     np.testing.assert_allclose(horizontal37[0].numpy(), horizontal[0].numpy() / 37.0, rtol=1e-9)
 
 
-
 def test_no_contact_plane_from_a_neighbour_of_that_orientation():
     """A backdrop (segment 1, the wall y = 2, no plane) seen above a table top (segment 0, z = 0.7 for y < 1, its
     plane tilted by 3 degrees as a noisy fit is): the horizontal plane through the table's rim is the table's own
@@ -77,12 +76,12 @@ def test_no_contact_plane_from_a_neighbour_of_that_orientation():
     theta = torch.stack([table, wall])
     down = torch.from_numpy(pose[:3, :3].T @ np.array([0.0, 0.0, -1.0]))
     bases = oriented_bases(down, ("horizontal",))
-    ((_, without),) = contact_planes(rays, segments, planes, theta, bases, 0.03, 8, 32, torch.Generator().manual_seed(0))
+    ((_, without),) = contact_planes(rays, segments, planes, theta, bases, 0.03, 8, 32,
+                                     torch.Generator().manual_seed(0))
     ((_, with_test),) = contact_planes(rays, segments, planes, theta, bases, 0.03, 8, 32,
                                        torch.Generator().manual_seed(0), parallel_angle=10.0)
     assert int(without[1]) > 12 and int(with_test[1]) == 0
     # the floor below a wall keeps its contact plane: the wall's normal is 90 degrees from the horizontal's
-    segments = torch.where(on_table, 0, 1)
     planes = torch.where(segments == 1, 1, -1)
     ((_, floor_support),) = contact_planes(rays, segments, planes, theta, bases, 0.03, 8, 32,
                                            torch.Generator().manual_seed(0), parallel_angle=10.0)
