@@ -278,6 +278,16 @@ class CompletionState:
     cost_band: torch.Tensor  # [h, w] bool
 
 
+def _own_plane_ids(segments: torch.Tensor, support: torch.Tensor, offset: int) -> torch.Tensor:
+    """[h, w] plane ids of a slot that gives each segment its own plane of one per-segment fit (``support`` [S],
+    its planes' ids ``offset + segment``): -1 where the segment has none (support 0) and outside the segments."""
+    if not support.numel():
+        return torch.full_like(segments, -1)
+    safe = segments.clamp_min(0)
+    planned = (segments >= 0) & (support[safe] > 0)
+    return torch.where(planned, offset + safe, torch.full_like(segments, -1))
+
+
 def _view_warp(inputs: CompletionInputs, sweep: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, float]:
     """The view's ``depth_warp`` to its sources, in units of the sweep's median depth (``sweep`` [h, w], the
     candidates' last slot), so that both stages score candidates with the same float32 warp."""
@@ -326,9 +336,7 @@ def prepare_completion(inputs: CompletionInputs, config: ClassicalConfig) -> Com
         # one more slot: each segment's plane of its interior seeds (ids after the view's own planes)
         fit = segment_planes(rays, segments, inputs.sweep_depth, interior, config.plane_threshold, config.hypotheses,
                              config.min_plane_points, config.behind_weight, torch.Generator().manual_seed(config.seed + 1))
-        safe = segments.clamp_min(0)
-        planned = (segments >= 0) & (fit.support[safe] > 0)
-        slots.append(torch.where(planned, theta.shape[0] + safe, torch.full_like(segments, -1)))
+        slots.append(_own_plane_ids(segments, fit.support, theta.shape[0]))
         theta = torch.cat((theta, fit.theta))
     sweep = (inputs.sweep_depth if inputs.fill_depth is None else inputs.fill_depth).double()
     warp = _view_warp(inputs, sweep)
@@ -402,10 +410,7 @@ def second_stage(state: CompletionState, inputs: CompletionInputs, config: Class
                                  torch.Generator().manual_seed(config.seed))
         offset = state.theta.shape[0]  # the new planes' ids follow the view's own: round * S + segment
         theta = torch.cat((state.theta, fit.theta))
-        safe = segments.clamp_min(0)
-        planned = ((segments >= 0) & (fit.support[safe] > 0) if fit.support.numel()
-                   else torch.zeros_like(segments, dtype=torch.bool))
-        ids = torch.where(planned, offset + safe, torch.full_like(segments, -1))
+        ids = _own_plane_ids(segments, fit.support, offset)
         new_depth = _plane_depth(theta, ids, camera_rays(inputs.K.double(), h, w))
         lo, hi = inputs.depth_range
         new_depth = torch.where((new_depth > 0.5 * lo) & (new_depth < 2.0 * hi), new_depth, torch.zeros_like(new_depth))
