@@ -17,12 +17,21 @@ __all__ = ["ClassicalConfig"]
 class ClassicalConfig:
     """Settings of the weights-free estimator (sweep, segments, planar prior, re-scoring)."""
 
-    sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(top_k=2, variance_eps=1e-5))
-    """The plane sweep that gives the confident depths: matching on a 160x120 grid as ``--model planesweep``,
-    but the mean of the best 2 sources' NCC instead of 3. The edges that seed the planes are often seen by
-    only 2 of the sources (16-view synthetic orbits: 29 % of frame 10's pixels are seen by 3 of its 7 sources);
-    with 3 the third is an unseen source (-1) and the true depth cannot reach ``confident_score``, so the
-    winner is a depth where some other edge matches. Room/none 16 views 320x240, all 16 frames (tau of the
+    sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(
+        top_k=2, variance_eps=1e-5, max_working_pixels=320 * 240, range_pass_pixels=160 * 120))
+    """The plane sweep that gives the confident depths: matching on the completion grid (320x240 at most; its first
+    pass, which only narrows the range of the second, on 160x120), and the mean of the best 2 sources' NCC instead
+    of 3. On ``--model planesweep``'s 160x120 grid the seeds along the edges came 2x upsampled onto the completion
+    grid, and a fine periodic texture aliased: outdoor/low frame 10's cars (checker, 16 % of its pixels) had sweep
+    tau 0.32 with 78 % of them confident. 40 views 640x480, single frames (room none 1 / 20, room/low 20, objects
+    none 0 / 20, objects/low 10, outdoor low 10 / none 0), tau of the selection, 160x120 -> 240x180 -> 320x240 (both
+    passes) -> 320x240 after a 160x120 first pass: 0.871 / 0.937 / 0.805 / 0.690 / 0.727 / 0.681 / 0.619 / 0.126 ->
+    0.865 / 0.912 / 0.833 / 0.705 / 0.719 / 0.688 / 0.696 / 0.258 -> 0.864 / 0.961 / 0.829 / 0.710 / 0.796 / 0.702 /
+    0.750 / 0.202 -> 0.962 / 0.958 / 0.837 / 0.714 / 0.741 / 0.706 / 0.744 / 0.205; both passes at 320x240 took
+    4.0 s/frame to predict on room/none (the whole precompute at 1.9 s before). The edges that seed the planes are
+    often seen by only 2 of the sources (16-view synthetic orbits: 29 % of frame 10's pixels are seen by 3 of its
+    7 sources); with 3 the third is an unseen source (-1) and the true depth cannot reach ``confident_score``, so
+    the winner is a depth where some other edge matches. Room/none 16 views 320x240, all 16 frames (tau of the
     completed depth): 50.1 % with 3, 62.0 % with 2; objects/none 43.9 vs 42.8 % (noise of the plane fits).
     Its NCC variance floor is 1e-5 (``--model planesweep``: 1e-4, which capped the NCC of a 0.012 step at 0.26):
     with ``flat_edge_threshold``, 40 views 640x480, frames 0/10/20, selection tau room/low 81.3 / 69.3 / 77.4 ->
@@ -41,11 +50,13 @@ class ClassicalConfig:
     17.4 / 19.8 / 36.2 % vs 18.3 / 20.3 / 38.9 % with 0; taking it only where the fronto score is below
     ``confident_score``: 3 seeds 16.7 / 21.4 / 37.8 vs 17.7 / 20.9 / 38.8 %)."""
     fill_sweep: PlaneSweepConfig | None = field(default_factory=PlaneSweepConfig)
-    """A second sweep (default: ``--model planesweep``'s, best 3 sources) whose depth is the sweep's candidate in
-    the selection and the fallback where no plane is chosen (None: the seeding sweep's own depth). The best-2
-    mean finds more seeds but is noisier on texture: objects/full 16 views, even frames, tau 72.3 % with the
+    """A second sweep (default: ``--model planesweep``'s, best 3 sources on 160x120) whose depth is the sweep's
+    candidate in the selection and the fallback where no plane is chosen (None: the seeding sweep's own depth). The
+    best-2 mean finds more seeds but is noisier on texture: objects/full 16 views, even frames, tau 72.3 % with the
     seeding sweep's depth, 75.6 % with this one; room/none 60.0 vs 59.6, objects/none 46.4 vs 47.8, room/low
-    64.1 vs 63.8 %; one more sweep per frame (+0.2-0.4 s on 2 cores at 320x240)."""
+    64.1 vs 63.8 %; one more sweep per frame (+0.2-0.4 s on 2 cores at 320x240). On the seeding sweep's grids
+    (the 8 frames of ``sweep``) it was 0.001-0.013 better and 0.3-0.4 s/frame slower (objects/full 3.01 s/frame,
+    over the 3 s budget)."""
     max_completion_pixels: int = 320 * 240
     """Segments, planes and re-scoring run on a grid of at most this many pixels (aspect kept); the
     planes are then evaluated at the input resolution."""

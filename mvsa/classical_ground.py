@@ -25,7 +25,7 @@ import torch
 
 from mvsa.camera import camera_rays
 from mvsa.depth_range import depth_planes, refine_depth_range
-from mvsa.planesweep import PlaneSweep, working_inputs
+from mvsa.planesweep import PlaneSweep, pass_grids
 
 __all__ = ["ground_normal", "ground_sweep"]
 
@@ -66,26 +66,27 @@ def ground_sweep(sweep: PlaneSweep, ref_image: torch.Tensor, src_images: torch.T
     cfg = sweep.config
     batch = src_images.shape[0]
     ref_pose, src_pose = ref_pose.to(f64), src_pose.to(f64)
-    ref_grey, src_grey, K_w, src_KR_t = working_inputs(ref_image.float(), src_images.float(), K.to(f64), src_K.to(f64),
-                                                       ref_pose, src_pose, cfg.max_working_pixels)
-    h, w = ref_grey.shape[-2:]
-
+    grids = pass_grids(ref_image.float(), src_images.float(), K.to(f64), src_K.to(f64), ref_pose, src_pose, cfg,
+                       num_refinements)
     normals = torch.einsum("bij,i->bj", ref_pose[:, :3, :3], down.to(f64))  # [B, 3] down in each camera frame
-    rays = camera_rays(K_w, h, w)  # [B, h, w, 3], z = 1
-    dot = torch.einsum("bhwc,bc->bhw", rays, normals)  # [B, h, w] n . r
-    hits = dot > MIN_RAY_DOT
     lo, hi = (torch.as_tensor(v, dtype=f64).reshape(-1).expand(batch) for v in depth_range)
-    top = dot.flatten(1).amax(1).clamp_min(MIN_RAY_DOT)  # [B]: the steepest ray (the lowest row)
-    min_c, max_c = (lo * top).view(-1, 1, 1, 1), (hi * top).view(-1, 1, 1, 1)
+    min_c = max_c = None
 
     height_map = None
-    for pass_index in range(num_refinements + 1):
+    for pass_index, (ref_grey, src_grey, K_w, src_KR_t) in enumerate(grids):
         if pass_index > 0:
-            # the heights of the first pass's better half of the ground pixels (the quantile rule of the cascade)
+            # the heights of the last pass's better half of the ground pixels (the quantile rule of the cascade)
             good = hits & (score > 0)
             fill = torch.where(good.flatten(1).any(1), height_map.flatten(1).where(good.flatten(1), torch.nan)
                                .nanmedian(1).values, min_c.flatten()).view(-1, 1, 1)
             min_c, max_c = refine_depth_range(torch.where(good, height_map, fill).unsqueeze(1).double(), min_c, max_c)
+        h, w = ref_grey.shape[-2:]  # the pass's grid
+        rays = camera_rays(K_w, h, w)  # [B, h, w, 3], z = 1
+        dot = torch.einsum("bhwc,bc->bhw", rays, normals)  # [B, h, w] n . r
+        hits = dot > MIN_RAY_DOT
+        if min_c is None:
+            top = dot.flatten(1).amax(1).clamp_min(MIN_RAY_DOT)  # [B]: the steepest ray (the lowest row)
+            min_c, max_c = (lo * top).view(-1, 1, 1, 1), (hi * top).view(-1, 1, 1, 1)
         planes = depth_planes(min_c, max_c, cfg.num_planes)  # [B, D] heights
         scores = sweep._scores(ref_grey, src_grey, K_w, src_KR_t, planes, normals=normals)  # [B, D, h, w]
         height_map, score = PlaneSweep._winner_take_all(scores, planes)  # the sub-plane refined height

@@ -19,6 +19,9 @@ One pass:
    pixel is occluded or out of view;
 5. winner-take-all over the planes with parabolic sub-plane refinement (in log depth, where the
    planes are evenly spaced), then bilinear upsampling to the input resolution.
+
+With ``range_pass_pixels`` the passes before the last, whose depth only sets the next pass's range,
+match on a coarser grid than the last one.
 """
 
 from __future__ import annotations
@@ -65,6 +68,9 @@ class PlaneSweepConfig:
     plane at a time (a few [sources, h, w] buffers); both give the same scores to float32 rounding."""
     variance_eps: float = 1e-4
     """Floor on patch intensity variance (intensities in [0, 1]); flat patches give NCC ~ 0."""
+    range_pass_pixels: int | None = None
+    """The passes before the last, which only narrow the depth range of the next, match on a grid of at most this
+    many pixels (None: ``max_working_pixels``, as every pass). Their ``outputs`` entries are on that grid."""
 
 
 def _as_float_images(images: torch.Tensor, name: str) -> torch.Tensor:
@@ -344,14 +350,12 @@ class PlaneSweep:
                 f"max={max_d.flatten().tolist()} (do the sources have distinct camera centres?)"
             )
 
-        ref_grey, src_grey, K_w, src_KR_t = working_inputs(ref_image, src_images, K, src_K, ref_pose, src_pose,
-                                                           cfg.max_working_pixels)
-        h, w = ref_grey.shape[-2:]
+        grids = pass_grids(ref_image, src_images, K, src_K, ref_pose, src_pose, cfg, num_refinements)
 
         depth_ranges: list[tuple[torch.Tensor, torch.Tensor]] = []
         outputs: list[dict[str, torch.Tensor]] = []
         depth_w = None
-        for pass_index in range(num_refinements + 1):
+        for pass_index, (ref_grey, src_grey, K_w, src_KR_t) in enumerate(grids):
             if pass_index > 0:
                 min_d, max_d = refine_depth_range(depth_w.unsqueeze(1).double(), min_d, max_d)
             planes = depth_planes(min_d, max_d, cfg.num_planes)  # [B, D]
@@ -362,6 +366,7 @@ class PlaneSweep:
             )
 
         depth = depth_w
+        h, w = depth_w.shape[-2:]
         if (h, w) != (H, W):
             log_depth = F.interpolate(
                 torch.log(depth_w).unsqueeze(1), size=(H, W), mode="bilinear", align_corners=False
@@ -393,6 +398,18 @@ def working_inputs(
     KR = src_K_w @ src_T_ref[..., :3, :3]
     Kt = (src_K_w @ src_T_ref[..., :3, 3:]).squeeze(-1)
     return ref_grey, src_grey, K_w, (KR, Kt)
+
+
+def pass_grids(ref_image, src_images, K, src_K, ref_pose, src_pose, config: PlaneSweepConfig,
+               num_refinements: int) -> list[tuple]:
+    """:func:`working_inputs` of each of the ``num_refinements + 1`` passes: ``config.range_pass_pixels`` for all
+    but the last, whose depth is the result, ``config.max_working_pixels`` for that one (one grid computed once
+    where they are the same)."""
+    fine = working_inputs(ref_image, src_images, K, src_K, ref_pose, src_pose, config.max_working_pixels)
+    coarse = fine
+    if num_refinements > 0 and config.range_pass_pixels is not None:
+        coarse = working_inputs(ref_image, src_images, K, src_K, ref_pose, src_pose, config.range_pass_pixels)
+    return [coarse] * num_refinements + [fine]
 
 
 class _SweepBuffers:

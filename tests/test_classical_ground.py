@@ -124,3 +124,16 @@ def test_ground_sweep_scales_with_the_scene(road):
                                 batch[4], batch[5], down, (torch.tensor([scale]), torch.tensor([200.0 * scale])))
         depths.append(depth[0].double())
     assert _tau(depths[1] / 37.0, depths[0].clamp_min(1e-9), ground) > 0.98
+
+
+def test_ground_sweep_narrows_its_range_on_a_coarser_grid(road):
+    """``range_pass_pixels``: the first pass (which only sets the second pass's heights) on a quarter of the
+    pixels; the result is on the full grid and as right on the road."""
+    K, poses, images, truth, ground = road
+    sweep = PlaneSweep(PlaneSweepConfig(top_k=2, max_working_pixels=W * H, range_pass_pixels=W * H // 4))
+    batch = PlaneSweep._batch_inputs(images[0], images[1:], K, poses[0], poses[1:], None)
+    down = ground_normal(torch.from_numpy(poses))
+    depth, score = ground_sweep(sweep, batch[0].float() / 255.0, batch[1].float() / 255.0, batch[2], batch[3],
+                                batch[4], batch[5], down, (torch.tensor([1.0]), torch.tensor([200.0])))
+    assert depth.shape == score.shape == (1, H, W)
+    assert _tau(depth[0].double(), truth, ground) > 0.45

@@ -94,6 +94,27 @@ def test_metric_scale_follows_the_poses(scene, prediction):
     assert float(ratio.median()) == pytest.approx(factor, rel=0.01)
 
 
+def test_range_pass_on_a_coarser_grid(scene):
+    """``range_pass_pixels``: the first pass, which only narrows the range, on a quarter of the last pass's
+    pixels; the cascade rule reads that pass's depth, and the depth (from the last pass) is as right as with both
+    passes on the fine grid."""
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    config = PlaneSweepConfig(max_working_pixels=320 * 240, range_pass_pixels=160 * 120)
+    pred = PlaneSweep(config).predict(scene["ref"], scene["src"], scene["K"], scene["ref_pose"], scene["src_pose"])
+    assert pred.outputs[0]["depth_bhw"].shape == (1, 120, 160) and pred.outputs[1]["depth_bhw"].shape == (1, 240, 320)
+    (lo1, hi1), (lo2, hi2) = pred.depth_ranges
+    q05, q95 = torch.quantile(pred.outputs[0]["depth_bhw"].flatten().double(),
+                              torch.tensor([0.05, 0.95], dtype=torch.float64))
+    assert float(lo2) == pytest.approx(max(float(lo1), 0.75 * float(q05)), rel=1e-5)
+    assert float(hi2) == pytest.approx(min(float(hi1), 1.25 * float(q95)), rel=1e-5)
+    fine = PlaneSweep(PlaneSweepConfig(max_working_pixels=320 * 240)).predict(
+        scene["ref"], scene["src"], scene["K"], scene["ref_pose"], scene["src_pose"])
+    depth, fine_depth = _at_matching_grid(pred.depth), _at_matching_grid(fine.depth)
+    median = float(((depth - scene["gt"]).abs() / scene["gt"]).median())
+    inliers, fine_inliers = float(inlier_ratio(depth, scene["gt"])), float(inlier_ratio(fine_depth, scene["gt"]))
+    assert median <= 0.03 and inliers > fine_inliers - 0.02, (median, inliers, fine_inliers)
+
+
 @pytest.fixture(scope="module")
 def small(scene):
     """A fast setup: the fixture at a quarter of the resolution, two sources (uint8, channels-first)."""

@@ -381,6 +381,11 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
     if estimator.kind == "classical":  # the selection's per-source segment cost and the span edge test change the maps
         cfg = estimator.model.config
         settings["classical_selection"] = [cfg.segment_sources, cfg.edge_span_threshold]
+        # the seeding and fill sweeps' matching grids (160x120 before: maps made then differ)
+        fill = cfg.fill_sweep
+        settings["classical_sweep_pixels"] = [cfg.sweep.max_working_pixels, cfg.sweep.range_pass_pixels,
+                                              fill.max_working_pixels if fill else None,
+                                              fill.range_pass_pixels if fill else None]
         # the flat-segment cut and the seeding sweep's NCC variance floor (1e-4 before it) change the seeds
         settings["classical_facets"] = [cfg.flat_edge_threshold, cfg.flat_split_cover, cfg.sweep.variance_eps]
         if cfg.interior_seed_distance > 0:  # one more plane per segment, of the depths far from its edges
