@@ -127,6 +127,10 @@ class PlaneSweep:
         if self.config.min_seen != 0 and not 1 <= self.config.min_seen < self.config.top_k:
             raise PlaneSweepInputError(f"min_seen must be 0 (off) or in [1, top_k = {self.config.top_k}), "
                                        f"got {self.config.min_seen}")
+        for name in ("max_working_pixels", "range_pass_pixels"):
+            pixels = getattr(self.config, name)
+            if pixels is not None and pixels < 1:
+                raise PlaneSweepInputError(f"{name} must be a positive number of pixels, got {pixels}")
 
     # ------------------------------------------------------------------ input handling
 

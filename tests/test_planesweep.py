@@ -107,6 +107,8 @@ def test_range_pass_on_a_coarser_grid(scene):
                               torch.tensor([0.05, 0.95], dtype=torch.float64))
     assert float(lo2) == pytest.approx(max(float(lo1), 0.75 * float(q05)), rel=1e-5)
     assert float(hi2) == pytest.approx(min(float(hi1), 1.25 * float(q95)), rel=1e-5)
+    with pytest.raises(PlaneSweepInputError, match="range_pass_pixels must be a positive"):
+        PlaneSweep(PlaneSweepConfig(range_pass_pixels=0))
     fine = PlaneSweep(PlaneSweepConfig(max_working_pixels=320 * 240)).predict(
         scene["ref"], scene["src"], scene["K"], scene["ref_pose"], scene["src_pose"])
     depth, fine_depth = _at_matching_grid(pred.depth), _at_matching_grid(fine.depth)
