@@ -315,8 +315,9 @@ class PlaneSweep:
         Returns:
             MVSAPrediction with ``depth`` [B, H, W] (input resolution; [H, W] for unbatched
             inputs, as ``MVSA.predict``), ``sky = None``, the range of
-            every pass and per pass ``depth_bhw`` / ``score_bhw`` (working grid; the score is the
-            aggregated NCC of the chosen plane, in [-1, 1]) and ``depth_planes_bd``.
+            every pass and per pass ``depth_bhw`` / ``score_bhw`` (that pass's working grid: with
+            ``range_pass_pixels`` all but the last are coarser; the score is the aggregated NCC of the
+            chosen plane, in [-1, 1]) and ``depth_planes_bd``.
         """
         cfg = self.config
         ref_image, src_images, K, src_K, ref_pose, src_pose, (H, W), unbatched = self._batch_inputs(
