@@ -26,6 +26,7 @@ import torch
 from mvsa.camera import camera_rays
 from mvsa.depth_range import depth_planes, refine_depth_range
 from mvsa.planesweep import PlaneSweep, pass_grids
+from mvsa.sweep_brightness import brightness_gains, unambiguous_matches, with_gains
 
 __all__ = ["ground_normal", "ground_sweep"]
 
@@ -73,13 +74,17 @@ def ground_sweep(sweep: PlaneSweep, ref_image: torch.Tensor, src_images: torch.T
     min_c = max_c = None
 
     height_map = None
-    for pass_index, (ref_grey, src_grey, K_w, src_KR_t) in enumerate(grids):
+    for pass_index, grid in enumerate(grids):
         if pass_index > 0:
+            if cfg.mean_weight > 0:  # as PlaneSweep.predict: exposure changes out before the mean term
+                depth = torch.where(hits, height_map / dot.clamp_min(MIN_RAY_DOT), torch.zeros_like(height_map))
+                grid = with_gains(grid, brightness_gains(grids[pass_index - 1], depth, reliable & hits))
             # the heights of the last pass's better half of the ground pixels (the quantile rule of the cascade)
             good = hits & (score > 0)
             fill = torch.where(good.flatten(1).any(1), height_map.flatten(1).where(good.flatten(1), torch.nan)
                                .nanmedian(1).values, min_c.flatten()).view(-1, 1, 1)
             min_c, max_c = refine_depth_range(torch.where(good, height_map, fill).unsqueeze(1).double(), min_c, max_c)
+        ref_grey, src_grey, K_w, src_KR_t = grid
         h, w = ref_grey.shape[-2:]  # the pass's grid
         rays = camera_rays(K_w, h, w)  # [B, h, w, 3], z = 1
         dot = torch.einsum("bhwc,bc->bhw", rays, normals)  # [B, h, w] n . r
@@ -90,6 +95,8 @@ def ground_sweep(sweep: PlaneSweep, ref_image: torch.Tensor, src_images: torch.T
         planes = depth_planes(min_c, max_c, cfg.num_planes)  # [B, D] heights
         scores = sweep._scores(ref_grey, src_grey, K_w, src_KR_t, planes, normals=normals)  # [B, D, h, w]
         height_map, score = PlaneSweep._winner_take_all(scores, planes)  # the sub-plane refined height
+        if cfg.mean_weight > 0 and pass_index + 1 < len(grids):
+            reliable = unambiguous_matches(scores[0], score)
         del scores
         height_map = height_map.double()
         score = torch.where(hits, score, torch.full_like(score, -1.0))

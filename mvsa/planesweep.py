@@ -38,6 +38,8 @@ from mvsa.config import MVSAInputError
 from mvsa.depth_range import depth_planes, heuristic_depth_range, refine_depth_range
 from mvsa.inputs import images_channels_first
 from mvsa.prediction import MVSAPrediction
+from mvsa.planesweep_topk import SweepBuffers, mean_top_k, mean_top_k_with_terms
+from mvsa.sweep_brightness import brightness_gains, unambiguous_matches, with_gains
 
 __all__ = ["PlaneSweepConfig", "PlaneSweep", "PlaneSweepInputError"]
 
@@ -68,6 +70,15 @@ class PlaneSweepConfig:
     plane at a time (a few [sources, h, w] buffers); both give the same scores to float32 rounding."""
     variance_eps: float = 1e-4
     """Floor on patch intensity variance (intensities in [0, 1]); flat patches give NCC ~ 0."""
+    mean_weight: float = 0.0
+    """Each source's NCC less ``mean_weight * min(|window mean difference| / mean_tolerance, 1)`` (0: plain NCC).
+    NCC ignores a patch's brightness, so on a row of uniform facets any edge matches any other; under constant
+    exposure a matching patch also keeps its brightness."""
+    mean_tolerance: float = 0.02
+    """Window-mean difference (intensities in [0, 1]) at which the mean term reaches its weight."""
+    mean_contrast: float | None = None
+    """The term's weight at a pixel is ``mean_weight * c / (c + v)`` with ``v`` the variance of its reference window
+    and ``c`` this (None: ``mean_weight`` everywhere): NCC alone decides where a window has texture."""
     range_pass_pixels: int | None = None
     """The passes before the last, which only narrow the depth range of the next, match on a grid of at most this
     many pixels (None: ``max_working_pixels``, as every pass). Their ``outputs`` entries are on that grid."""
@@ -176,11 +187,12 @@ class PlaneSweep:
         src_KR_t: tuple[torch.Tensor, torch.Tensor],  # [B, M, 3, 3], [B, M, 3], float64
         planes: torch.Tensor,  # [B, D]
         normals: torch.Tensor | None = None,  # [B, 3] unit plane normals in the reference camera frame
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Aggregated NCC [B, D, h, w] of every plane, one plane at a time: the buffers are a few [M, h, w] arrays
         reused for every plane (a chunk of planes at once cost GBs of fresh pages per chunk). ``planes``: the
         fronto-parallel planes' depths, or with ``normals`` the planes ``normal . X = planes[d]`` (see
-        ``_plane_warps``)."""
+        ``_plane_warps``). With ``mean_weight`` the scores include the window-mean term (they rank the planes), and
+        the second tensor is the same sources' NCC without it; else None."""
         cfg = self.config
         batch, num_src = src_grey.shape[:2]
         height, width = ref_grey.shape[-2:]
@@ -192,10 +204,16 @@ class PlaneSweep:
         count = _box_sum(torch.ones(1, 1, height, width), size)[0, 0]  # [h, w]
         mean_r = _box_sum(ref_grey, size)[:, 0] / count  # [B, h, w]
         var_r = (_box_sum(ref_grey * ref_grey, size)[:, 0] / count - mean_r**2).clamp_min(0)
+        mean_weights = None  # [B, h, w] the window-mean term's weight at each pixel
+        if cfg.mean_weight > 0:
+            mean_weights = torch.full_like(var_r, cfg.mean_weight)
+            if cfg.mean_contrast is not None:
+                mean_weights = mean_weights * cfg.mean_contrast / (cfg.mean_contrast + var_r)
         var_r = var_r + cfg.variance_eps
         inv_count = 1.0 / count
 
         scores = torch.empty(batch, num_planes, height, width)
+        plain = torch.empty(batch, num_planes, height, width) if cfg.mean_weight > 0 else None
         kernel = _fused_kernel() if cfg.backend != "torch" else None
         if cfg.backend == "numba" and kernel is None:
             raise PlaneSweepInputError("backend='numba' but numba is not installed or its kernel does not compile here")
@@ -206,9 +224,10 @@ class PlaneSweep:
                 kernel(src_grey[b, :, 0].contiguous().numpy(), ref_grey[b, 0].contiguous().numpy(),
                        mean_r[b].double().numpy(), var_r[b].double().numpy(), inv_count.double().numpy(),
                        cols.numpy(), rows.numpy(), top_k, size, cfg.variance_eps, _numba_threads(), scores[b].numpy(),
-                       cfg.min_seen)
-            return scores
-        buffers = _SweepBuffers(num_src, height, width, top_k)
+                       cfg.min_seen, (mean_weights[b].double() if plain is not None else torch.empty(0, 0)).numpy(),
+                       cfg.mean_tolerance, (plain[b] if plain is not None else torch.empty(0, 0, 0)).numpy())
+            return scores, plain
+        buffers = SweepBuffers(num_src, height, width, top_k)
         for b in range(batch):
             cols, rows, in_front, inside = _plane_warps(
                 K_w[b], src_KR_t[0][b], src_KR_t[1][b], planes[b], height, width,
@@ -218,13 +237,17 @@ class PlaneSweep:
             for d in range(num_planes):
                 ncc = self._plane_ncc(
                     src, ref, mean_r[b], var_r[b], inv_count, cols[d], rows[d], bool(in_front[d]),
-                    bool(inside[d]), buffers)  # [M, h, w]
-                _mean_top_k(ncc, top_k, scores[b, d], buffers, cfg.min_seen)
-        return scores
+                    bool(inside[d]), buffers, None if mean_weights is None else mean_weights[b])  # [M, h, w]
+                if plain is None:
+                    mean_top_k(ncc, top_k, scores[b, d], buffers, cfg.min_seen)
+                else:
+                    mean_top_k_with_terms(ncc, buffers.sums[0], top_k, scores[b, d], plain[b, d], cfg.min_seen)
+        return scores, plain
 
     def _plane_ncc(self, src, ref, mean_r, var_r, inv_count, cols, rows, in_front: bool, inside: bool,
-                   buf: "_SweepBuffers") -> torch.Tensor:
-        """NCC [M, h, w] of every source warped by one plane (-1 where the plane point is not seen)."""
+                   buf: "SweepBuffers", mean_weights: torch.Tensor | None = None) -> torch.Tensor:
+        """NCC [M, h, w] of every source warped by one plane (-1 where the plane point is not seen), less the
+        window-mean term with ``mean_weights`` [h, w] (the term is left in ``buf.sums[0]``, 0 where not seen)."""
         import cv2
 
         cfg = self.config
@@ -256,18 +279,26 @@ class PlaneSweep:
         mean_s.mul_(inv_count)
         var_s.mul_(inv_count).addcmul_(mean_s, mean_s, value=-1.0).clamp_min_(0).add_(cfg.variance_eps)
         ncc.mul_(inv_count).addcmul_(mean_s, mean_r, value=-1.0).div_(var_s.mul_(var_r).sqrt_())
+        if mean_weights is not None:
+            term = mean_s.sub_(mean_r).abs_().div_(cfg.mean_tolerance).clamp_max_(1.0).mul_(mean_weights)
+            ncc.sub_(term)
         if not inside:
             outside = torch.gt(grid.abs_().amax(-1), 1.0, out=buf.outside)
             if not in_front:
                 outside |= behind
             ncc.masked_fill_(outside, -1.0)
+            if mean_weights is not None:
+                term.masked_fill_(outside, 0.0)
         return ncc
 
     @staticmethod
     def _winner_take_all(
-        scores: torch.Tensor, planes: torch.Tensor
+        scored: torch.Tensor | tuple[torch.Tensor, torch.Tensor | None], planes: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Best plane per pixel with parabolic sub-plane refinement: (depth, score) [B, h, w]."""
+        """Best plane per pixel with parabolic sub-plane refinement: (depth, score) [B, h, w]. ``scored``: the
+        scores [B, D, h, w], or what ``_scores`` returns: the best plane by its scores, the score reported without
+        the window-mean term where it has one."""
+        scores, plain = scored if isinstance(scored, tuple) else (scored, None)
         num_planes = scores.shape[1]
         best_score, best = scores.max(dim=1)  # [B, h, w]
         lo = (best - 1).clamp_min(0)
@@ -281,6 +312,8 @@ class PlaneSweep:
         log_lo = torch.log(planes[:, 0]).view(-1, 1, 1)
         log_step = (torch.log(planes[:, -1] / planes[:, 0]) / (num_planes - 1)).view(-1, 1, 1)
         depth = torch.exp(log_lo + (best.to(log_lo.dtype) + offset.to(log_lo.dtype)) * log_step)
+        if plain is not None:
+            best_score = plain.gather(1, best.unsqueeze(1)).squeeze(1)
         return depth.float(), best_score
 
     # ------------------------------------------------------------------ the interface
@@ -359,12 +392,19 @@ class PlaneSweep:
 
         depth_ranges: list[tuple[torch.Tensor, torch.Tensor]] = []
         outputs: list[dict[str, torch.Tensor]] = []
-        depth_w = None
-        for pass_index, (ref_grey, src_grey, K_w, src_KR_t) in enumerate(grids):
+        depth_w = score = None
+        for pass_index, grid in enumerate(grids):
             if pass_index > 0:
                 min_d, max_d = refine_depth_range(depth_w.unsqueeze(1).double(), min_d, max_d)
+                if cfg.mean_weight > 0:  # the mean term compares brightness: take out the exposure changes first
+                    grid = with_gains(grid, brightness_gains(grids[pass_index - 1], depth_w, reliable))
+            ref_grey, src_grey, K_w, src_KR_t = grid
             planes = depth_planes(min_d, max_d, cfg.num_planes)  # [B, D]
-            depth_w, score = self._winner_take_all(self._scores(ref_grey, src_grey, K_w, src_KR_t, planes), planes)
+            scored = self._scores(ref_grey, src_grey, K_w, src_KR_t, planes)
+            depth_w, score = self._winner_take_all(scored, planes)
+            if cfg.mean_weight > 0 and pass_index + 1 < len(grids):
+                reliable = unambiguous_matches(scored[0], score)
+            del scored
             depth_ranges.append((min_d.reshape(-1).float(), max_d.reshape(-1).float()))
             outputs.append(
                 {"depth_bhw": depth_w, "score_bhw": score, "depth_planes_bd": planes.float()}
@@ -415,19 +455,6 @@ def pass_grids(ref_image, src_images, K, src_K, ref_pose, src_pose, config: Plan
     if num_refinements > 0 and config.range_pass_pixels is not None:
         coarse = working_inputs(ref_image, src_images, K, src_K, ref_pose, src_pose, config.range_pass_pixels)
     return [coarse] * num_refinements + [fine]
-
-
-class _SweepBuffers:
-    """The per-plane working arrays of one sweep, allocated once and reused for every plane."""
-
-    def __init__(self, num_src: int, height: int, width: int, top_k: int) -> None:
-        self.p = torch.empty(num_src, 3, height, width)  # homogeneous source pixels (scaled x, y; z)
-        self.grid = torch.empty(num_src, height, width, 2)
-        self.products = torch.empty(2, num_src, height, width)  # warped^2, warped * ref
-        self.sums = torch.empty(3, num_src, height, width)  # window sums -> mean, variance, NCC
-        self.outside = torch.empty(num_src, height, width, dtype=torch.bool)
-        self.tops = [torch.empty(height, width) for _ in range(top_k)]
-        self.spare = torch.empty(height, width)
 
 
 def _plane_warps(
@@ -505,42 +532,9 @@ def _fused_kernel():
 
             ones = np.ones((8, 8))  # compiles (or loads the cache) once, here
             sweep_scores(np.zeros((1, 8, 8), np.float32), np.zeros((8, 8), np.float32), ones, ones, ones,
-                         np.ones((1, 1, 3, 8)), np.ones((1, 1, 3, 8)), 1, 3, 1e-4, 1, np.empty((1, 8, 8), np.float32))
+                         np.ones((1, 1, 3, 8)), np.ones((1, 1, 3, 8)), 1, 3, 1e-4, 1, np.empty((1, 8, 8), np.float32),
+                         0, np.empty((0, 0)), 1.0, np.empty((0, 0, 0), np.float32))
         except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch path
             sweep_scores = None
         _FUSED.append(sweep_scores)
     return _FUSED[0]
-
-
-def _mean_top_k(ncc: torch.Tensor, top_k: int, out: torch.Tensor, buf: _SweepBuffers, min_seen: int = 0) -> None:
-    """Mean over the ``top_k`` largest of ``ncc`` [M, h, w] along M, into ``out`` [h, w] (with ``min_seen``:
-    over the seen ones among them, at least ``min_seen``; see ``PlaneSweepConfig.min_seen``).
-
-    An insertion network of max/min on [h, w] slices (2 top_k - 1 ops per source) instead of
-    ``topk``, which is several times slower on CPU for these shapes; ``ncc`` is overwritten.
-    """
-    num_src = ncc.shape[0]
-    if 1 <= min_seen < min(top_k, num_src):
-        best = ncc.topk(min(top_k, num_src), dim=0).values  # [k, h, w]
-        seen = best > -1.0  # an unseen source is exactly -1
-        count = seen.sum(0)
-        total = torch.where(seen, best, torch.zeros_like(best)).sum(0) - (min_seen - count).clamp_min(0)
-        torch.div(total, count.clamp_min(min_seen), out=out)
-        return
-    if top_k >= num_src:
-        torch.mean(ncc, dim=0, out=out)
-        return
-    tops = buf.tops
-    for t in tops:
-        t.fill_(-math.inf)
-    for m in range(num_src):
-        x = ncc[m]
-        for j in range(top_k - 1):
-            torch.maximum(tops[j], x, out=buf.spare)
-            torch.minimum(tops[j], x, out=x)  # what falls to the next level
-            tops[j], buf.spare = buf.spare, tops[j]
-        torch.maximum(tops[-1], x, out=tops[-1])
-    out.copy_(tops[0])
-    for t in tops[1:]:
-        out.add_(t)
-    out.div_(top_k)

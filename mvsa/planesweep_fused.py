@@ -1,7 +1,7 @@
 """The plane sweep's inner loop (warp, window statistics, NCC, top-k over sources) as one numba kernel.
 
 Same rules as the PyTorch path of :class:`mvsa.planesweep.PlaneSweep` (``_plane_ncc`` and
-``_mean_top_k``): bilinear sampling with border padding at the plane-induced source pixel, zero-padded
+``mvsa.planesweep_topk.mean_top_k``): bilinear sampling with border padding at the plane-induced source pixel, zero-padded
 ``patch_size`` windows normalised by their pixel count, NCC with the variance floor, -1 where the plane
 point is behind the source or outside it, the mean of the ``top_k`` best sources. Where PyTorch makes
 a dozen passes over [M, h, w] arrays per plane, this walks each (plane, source) once, row by row,
@@ -33,15 +33,21 @@ def sweep_scores(
     variance_eps: float,
     threads: int,  # numba.get_num_threads() (called outside: inside, it would stop the cache)
     out: np.ndarray,  # [D, h, w] float32: mean of the top_k NCCs
-    min_seen: int = 0,  # >= 1 and < top_k: mean over the seen ones of the top_k, at least min_seen (-1 pads)
+    min_seen: int,  # >= 1 and < top_k: mean over the seen ones of the top_k, at least min_seen (-1 pads); 0: off
+    mean_weights: np.ndarray,  # [h, w] float64: each NCC less mean_weights * min(|window mean difference| /
+    mean_tolerance: float,  # mean_tolerance, 1); [0, 0]: plain NCC
+    out_plain: np.ndarray,  # [D, h, w] float32: the same top_k sources' mean NCC without the term ([0, 0, 0]: none)
 ) -> None:
     num_planes, num_src = cols.shape[0], cols.shape[1]
     height, width = ref.shape
     pad = size // 2
     k = min(top_k, num_src)
     threads = max(1, min(threads, num_planes))
+    use_mean = mean_weights.shape[0] == height
+    plain = use_mean and out_plain.shape[0] == num_planes
     for t in nb.prange(threads):
         tops = np.empty((height, width, k), np.float32)  # per pixel, the best k so far, sorted
+        terms = np.zeros((height, width, k), np.float32)  # their mean terms (use_mean)
         ring = np.zeros((size, 3, width), np.float64)  # horizontal window sums of the last rows
         seen = np.zeros((size, width), np.bool_)  # the plane point is in front of and inside the source
         colsum = np.zeros((3, width), np.float64)
@@ -50,6 +56,7 @@ def sweep_scores(
         warped_ref = np.empty(width + size, np.float64)
         for d in range(t, num_planes, threads):
             tops[:] = -np.inf
+            terms[:] = 0.0
             for m in range(num_src):
                 ring[:] = 0.0
                 colsum[:] = 0.0
@@ -72,8 +79,11 @@ def sweep_scores(
                         ring[slot] = 0.0
                     y = yy - pad
                     if y >= 0:
-                        _ncc_row(colsum, mean_r[y], var_r[y], inv_count[y], seen[y % size], variance_eps,
-                                 tops[y])
+                        if use_mean:
+                            _ncc_mean_row(colsum, mean_r[y], var_r[y], inv_count[y], seen[y % size], variance_eps,
+                                          mean_weights[y], 1.0 / mean_tolerance, tops[y], terms[y])
+                        else:
+                            _ncc_row(colsum, mean_r[y], var_r[y], inv_count[y], seen[y % size], variance_eps, tops[y])
             if min_seen < 1 or min_seen >= k:
                 for y in range(height):
                     for x in range(width):
@@ -81,19 +91,27 @@ def sweep_scores(
                         for j in range(1, k):
                             total += tops[y, x, j]
                         out[d, y, x] = total / k
+                        if plain:
+                            for j in range(k):
+                                total += terms[y, x, j]
+                            out_plain[d, y, x] = total / k
             else:  # an unseen source is exactly -1 (NCC with the variance floor is > -1)
                 for y in range(height):
                     for x in range(width):
                         total = np.float32(0.0)
+                        term_total = np.float32(0.0)
                         count = 0
                         for j in range(k):
                             if tops[y, x, j] > -1.0:
                                 total += tops[y, x, j]
+                                term_total += terms[y, x, j]
                                 count += 1
                         if count < min_seen:
                             total -= np.float32(min_seen - count)
                             count = min_seen
                         out[d, y, x] = total / count
+                        if plain:
+                            out_plain[d, y, x] = (total + term_total) / count
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -164,3 +182,29 @@ def _ncc_row(colsum, mean_r, var_r, inv_count, seen, variance_eps, tops) -> None
             best = tops[x, j]
             tops[x, j] = max(best, ncc)
             ncc = min(best, ncc)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _ncc_mean_row(colsum, mean_r, var_r, inv_count, seen, variance_eps, mean_weights, inv_tolerance, tops,
+                  terms) -> None:
+    """As :func:`_ncc_row` with each NCC less its window-mean term ``mean_weights[x] * min(|mean_s - mean_r| *
+    inv_tolerance, 1)``; the terms move with their scores in ``terms`` [w, k]."""
+    width, k = tops.shape
+    for x in range(width):
+        if seen[x]:
+            mean_s = colsum[0, x] * inv_count[x]
+            var_s = max(colsum[1, x] * inv_count[x] - mean_s * mean_s, 0.0) + variance_eps
+            term = np.float32(mean_weights[x] * min(abs(mean_s - mean_r[x]) * inv_tolerance, 1.0))
+            ncc = np.float32((colsum[2, x] * inv_count[x] - mean_s * mean_r[x]) / math.sqrt(var_s * var_r[x])) - term
+        else:
+            ncc = np.float32(-1.0)
+            term = np.float32(0.0)
+        if ncc <= tops[x, k - 1]:  # most sources after the first few: not among the best k
+            continue
+        j = k - 1  # insertion from the end, the terms with their scores
+        while j > 0 and ncc > tops[x, j - 1]:
+            tops[x, j] = tops[x, j - 1]
+            terms[x, j] = terms[x, j - 1]
+            j -= 1
+        tops[x, j] = ncc
+        terms[x, j] = term
