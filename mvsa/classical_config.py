@@ -18,7 +18,8 @@ class ClassicalConfig:
     """Settings of the weights-free estimator (sweep, segments, planar prior, re-scoring)."""
 
     sweep: PlaneSweepConfig = field(default_factory=lambda: PlaneSweepConfig(
-        top_k=2, variance_eps=1e-5, max_working_pixels=320 * 240, range_pass_pixels=160 * 120))
+        top_k=2, variance_eps=1e-5, max_working_pixels=320 * 240, range_pass_pixels=160 * 120, mean_weight=0.6,
+        mean_contrast=3e-3))
     """The plane sweep that gives the confident depths: matching on the completion grid (320x240 at most; its first
     pass, which only narrows the range of the second, on 160x120), and the mean of the best 2 sources' NCC instead
     of 3. On ``--model planesweep``'s 160x120 grid the seeds along the edges came 2x upsampled onto the completion
@@ -37,7 +38,15 @@ class ClassicalConfig:
     with ``flat_edge_threshold``, 40 views 640x480, frames 0/10/20, selection tau room/low 81.3 / 69.3 / 77.4 ->
     93.7 / 81.6 / 80.3 %, objects/none 56.5 / 48.9 / 61.7 -> 65.3 / 58.4 / 65.6 %, room/full 92.8 / 92.7 / 90.5 ->
     93.0 / 89.4 / 90.7 %; with Gaussian noise of 2 levels on the images, room/low 84.4 / 74.8 / 71.6 (old settings)
-    -> 92.0 / 81.5 / 66.8 %, objects/none 54.7 / 51.8 / 54.0 -> 58.9 / 68.3 / 56.6 %."""
+    -> 92.0 / 81.5 / 66.8 %, objects/none 54.7 / 51.8 / 54.0 -> 58.9 / 68.3 / 56.6 %.
+    Each source's NCC less a window-mean term (``mean_weight`` 0.6 at a difference of 0.02, weighted by
+    3e-3 / (3e-3 + the reference window's variance); the winner reports its plain NCC; exposure changes measured on
+    the first pass and taken out, ``mvsa.sweep_brightness``): NCC ignores brightness, so on the objects' backdrop
+    of uniform facets one step apart any facet edge matched any other and the seeds were 6x too far (objects/none
+    frame 0: 92 % of its backdrop seeds had a smaller window-mean difference at the true depth). The same 8 frames
+    and room / objects / outdoor full frame 10, without -> with: 0.962 / 0.958 / 0.837 / 0.714 / 0.741 / 0.706 /
+    0.744 / 0.205, 0.921 / 0.859 / 0.723 -> 0.913 / 0.944 / 0.820 / 0.942 / 0.960 / 0.739 / 0.760 / 0.217, 0.917 /
+    0.906 / 0.718 (one weight everywhere: full frames 0.911 / 0.855 / 0.706)."""
     ground_sweep: bool = True
     """Also sweep planes parallel to the ground (mvsa.classical_ground; down from the cameras' x axes) and let
     each pixel of the seeding sweep keep whichever of the two matched better: a road or floor seen at a grazing
@@ -49,14 +58,17 @@ class ClassicalConfig:
     """The ground sweep's score must beat the fronto sweep's by this much (0.1: outdoor none / low / full, seed 0,
     17.4 / 19.8 / 36.2 % vs 18.3 / 20.3 / 38.9 % with 0; taking it only where the fronto score is below
     ``confident_score``: 3 seeds 16.7 / 21.4 / 37.8 vs 17.7 / 20.9 / 38.8 %)."""
-    fill_sweep: PlaneSweepConfig | None = field(default_factory=PlaneSweepConfig)
+    fill_sweep: PlaneSweepConfig | None = field(default_factory=lambda: PlaneSweepConfig(mean_weight=0.6,
+                                                                                         mean_contrast=3e-3))
     """A second sweep (default: ``--model planesweep``'s, best 3 sources on 160x120) whose depth is the sweep's
     candidate in the selection and the fallback where no plane is chosen (None: the seeding sweep's own depth). The
     best-2 mean finds more seeds but is noisier on texture: objects/full 16 views, even frames, tau 72.3 % with the
     seeding sweep's depth, 75.6 % with this one; room/none 60.0 vs 59.6, objects/none 46.4 vs 47.8, room/low
     64.1 vs 63.8 %; one more sweep per frame (+0.2-0.4 s on 2 cores at 320x240). On the seeding sweep's grids
     (the 8 frames of ``sweep``) it was 0.001-0.013 better and 0.3-0.4 s/frame slower (objects/full 3.01 s/frame,
-    over the 3 s budget)."""
+    over the 3 s budget). It has the seeding sweep's window-mean term too (the 8 frames of ``sweep``, one weight
+    everywhere, the fill sweep without -> with it: 0.956 / 0.940 / 0.816 / 0.909 / 0.963 / 0.698 / 0.751 / 0.289 ->
+    0.932 / 0.938 / 0.820 / 0.911 / 0.961 / 0.741 / 0.759 / 0.287)."""
     max_completion_pixels: int = 320 * 240
     """Segments, planes and re-scoring run on a grid of at most this many pixels (aspect kept); the
     planes are then evaluated at the input resolution."""

@@ -296,6 +296,7 @@ def test_precompute_model_classical_writes_maps(tmp_path):
     assert index["settings"]["classical_facets"] == [0.003, 0.9, 1e-5]
     assert index["settings"]["classical_second_stage"] == [True, 0.5, True, 0.3]
     assert index["settings"]["classical_sweep_pixels"] == [320 * 240, 160 * 120, 160 * 120, None]
+    assert index["settings"]["classical_sweep_mean"] == [[0.6, 0.02, 3e-3], [0.6, 0.02, 3e-3]]
     depth = folder.load_depth("frame_00001")
     assert depth.shape == (48, 64) and (depth > 0).mean() > 0.9
     confidence = folder.load_confidence("frame_00001", depth.shape)

@@ -386,6 +386,9 @@ def _settings(config: PrecomputeConfig, estimator, resolution_hw, poses, frames,
         settings["classical_sweep_pixels"] = [cfg.sweep.max_working_pixels, cfg.sweep.range_pass_pixels,
                                               fill.max_working_pixels if fill else None,
                                               fill.range_pass_pixels if fill else None]
+        # the sweeps' window-mean term (plain NCC before it: maps made then differ)
+        settings["classical_sweep_mean"] = [[c.mean_weight, c.mean_tolerance, c.mean_contrast] if c else None
+                                            for c in (cfg.sweep, fill)]
         # the flat-segment cut and the seeding sweep's NCC variance floor (1e-4 before it) change the seeds
         settings["classical_facets"] = [cfg.flat_edge_threshold, cfg.flat_split_cover, cfg.sweep.variance_eps]
         if cfg.interior_seed_distance > 0:  # one more plane per segment, of the depths far from its edges
