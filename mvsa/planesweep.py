@@ -73,7 +73,8 @@ class PlaneSweepConfig:
     mean_weight: float = 0.0
     """Each source's NCC less ``mean_weight * min(|window mean difference| / mean_tolerance, 1)`` (0: plain NCC).
     NCC ignores a patch's brightness, so on a row of uniform facets any edge matches any other; under constant
-    exposure a matching patch also keeps its brightness."""
+    exposure a matching patch also keeps its brightness. Each pass but the last measures every source's exposure
+    gain (``mvsa.sweep_brightness``) and the next divides it out; a single pass takes the views' exposure as equal."""
     mean_tolerance: float = 0.02
     """Window-mean difference (intensities in [0, 1]) at which the mean term reaches its weight."""
     mean_contrast: float | None = None
@@ -142,6 +143,13 @@ class PlaneSweep:
             pixels = getattr(self.config, name)
             if pixels is not None and pixels < 1:
                 raise PlaneSweepInputError(f"{name} must be a positive number of pixels, got {pixels}")
+        cfg = self.config
+        if not (math.isfinite(cfg.mean_weight) and cfg.mean_weight >= 0):
+            raise PlaneSweepInputError(f"mean_weight must be >= 0 (0: plain NCC), got {cfg.mean_weight}")
+        if not (math.isfinite(cfg.mean_tolerance) and cfg.mean_tolerance > 0):
+            raise PlaneSweepInputError(f"mean_tolerance must be > 0 (an intensity step), got {cfg.mean_tolerance}")
+        if cfg.mean_contrast is not None and not (math.isfinite(cfg.mean_contrast) and cfg.mean_contrast > 0):
+            raise PlaneSweepInputError(f"mean_contrast must be > 0 (a variance) or None, got {cfg.mean_contrast}")
 
     # ------------------------------------------------------------------ input handling
 

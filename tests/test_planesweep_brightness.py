@@ -150,3 +150,12 @@ def test_mean_term_backends_agree(stripes, min_seen):
     _, score = PlaneSweep._winner_take_all((ranking, plain), planes)
     best = ranking.argmax(1, keepdim=True)
     assert torch.equal(score, plain.gather(1, best).squeeze(1))
+
+
+@pytest.mark.parametrize("field, value", [("mean_weight", -0.1), ("mean_tolerance", 0.0), ("mean_contrast", 0.0),
+                                          ("mean_weight", float("nan"))])
+def test_bad_mean_term_settings_get_clear_errors(field, value):
+    from mvsa.planesweep import PlaneSweepInputError
+
+    with pytest.raises(PlaneSweepInputError, match=field):
+        PlaneSweep(PlaneSweepConfig(**{field: value}))
