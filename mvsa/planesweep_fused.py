@@ -1,9 +1,10 @@
 """The plane sweep's inner loop (warp, window statistics, NCC, top-k over sources) as one numba kernel.
 
 Same rules as the PyTorch path of :class:`mvsa.planesweep.PlaneSweep` (``_plane_ncc`` and
-``mvsa.planesweep_topk.mean_top_k``): bilinear sampling with border padding at the plane-induced source pixel, zero-padded
-``patch_size`` windows normalised by their pixel count, NCC with the variance floor, -1 where the plane
-point is behind the source or outside it, the mean of the ``top_k`` best sources. Where PyTorch makes
+``mvsa.planesweep_topk.mean_top_k``): bilinear sampling with border padding at the plane-induced source pixel,
+zero-padded ``patch_size`` windows normalised by their pixel count, NCC with the variance floor (less the optional
+window-mean term), -1 where the plane point is behind the source or outside it, the mean of the ``top_k`` best
+sources. Where PyTorch makes
 a dozen passes over [M, h, w] arrays per plane, this walks each (plane, source) once, row by row,
 keeping the window sums in a ring of ``patch_size`` rows (a few KB, in L1): ~10x less CPU time.
 
