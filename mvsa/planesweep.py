@@ -289,6 +289,7 @@ class PlaneSweep:
         ncc.mul_(inv_count).addcmul_(mean_s, mean_r, value=-1.0).div_(var_s.mul_(var_r).sqrt_())
         if mean_weights is not None:
             term = mean_s.sub_(mean_r).abs_().div_(cfg.mean_tolerance).clamp_max_(1.0).mul_(mean_weights)
+            torch.minimum(term, ncc + 0.999, out=term)  # a seen source stays above -1, the mark of an unseen one
             ncc.sub_(term)
         if not inside:
             outside = torch.gt(grid.abs_().amax(-1), 1.0, out=buf.outside)

@@ -195,8 +195,10 @@ def _ncc_mean_row(colsum, mean_r, var_r, inv_count, seen, variance_eps, mean_wei
         if seen[x]:
             mean_s = colsum[0, x] * inv_count[x]
             var_s = max(colsum[1, x] * inv_count[x] - mean_s * mean_s, 0.0) + variance_eps
-            term = np.float32(mean_weights[x] * min(abs(mean_s - mean_r[x]) * inv_tolerance, 1.0))
-            ncc = np.float32((colsum[2, x] * inv_count[x] - mean_s * mean_r[x]) / math.sqrt(var_s * var_r[x])) - term
+            score = (colsum[2, x] * inv_count[x] - mean_s * mean_r[x]) / math.sqrt(var_s * var_r[x])
+            # a seen source stays above -1, the mark of an unseen one (min_seen)
+            term = np.float32(min(mean_weights[x] * min(abs(mean_s - mean_r[x]) * inv_tolerance, 1.0), score + 0.999))
+            ncc = np.float32(score) - term
         else:
             ncc = np.float32(-1.0)
             term = np.float32(0.0)

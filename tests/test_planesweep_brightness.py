@@ -145,6 +145,7 @@ def test_mean_term_backends_agree(stripes, min_seen):
         np.testing.assert_allclose(a.numpy(), b.numpy(), atol=2e-4)
     ranking, plain = out["numba"]
     assert (plain >= ranking - 1e-6).all()  # the plain scores are the ranking's plus the terms
+    assert (ranking > -1.0).all()  # a seen source's term never takes it to -1, the mark of an unseen one
     assert (plain - ranking).amax() > 0.1  # and the scene has terms to add
     # the winner by the ranking, reported with its plain NCC
     _, score = PlaneSweep._winner_take_all((ranking, plain), planes)
