@@ -77,8 +77,8 @@ def ground_sweep(sweep: PlaneSweep, ref_image: torch.Tensor, src_images: torch.T
     for pass_index, grid in enumerate(grids):
         if pass_index > 0:
             if cfg.mean_weight > 0:  # as PlaneSweep.predict: exposure changes out before the mean term
-                depth = torch.where(hits, height_map / dot.clamp_min(MIN_RAY_DOT), torch.zeros_like(height_map))
-                grid = with_gains(grid, brightness_gains(grids[pass_index - 1], depth, reliable & hits))
+                grid = with_gains(grid, brightness_gains(grids[pass_index - 1], _depth_of(height_map, dot, hits),
+                                                         reliable & hits))
             # the heights of the last pass's better half of the ground pixels (the quantile rule of the cascade)
             good = hits & (score > 0)
             fill = torch.where(good.flatten(1).any(1), height_map.flatten(1).where(good.flatten(1), torch.nan)
@@ -93,12 +93,27 @@ def ground_sweep(sweep: PlaneSweep, ref_image: torch.Tensor, src_images: torch.T
             top = dot.flatten(1).amax(1).clamp_min(MIN_RAY_DOT)  # [B]: the steepest ray (the lowest row)
             min_c, max_c = (lo * top).view(-1, 1, 1, 1), (hi * top).view(-1, 1, 1, 1)
         planes = depth_planes(min_c, max_c, cfg.num_planes)  # [B, D] heights
-        scores = sweep._scores(ref_grey, src_grey, K_w, src_KR_t, planes, normals=normals)  # [B, D, h, w]
+        scores = _scores_below_horizon(sweep, grid, planes, normals, hits)  # [B, D, h, w] (ranking, plain)
         height_map, score = PlaneSweep._winner_take_all(scores, planes)  # the sub-plane refined height
         if cfg.mean_weight > 0 and pass_index + 1 < len(grids):
             reliable = unambiguous_matches(scores[0], score)
         del scores
         height_map = height_map.double()
         score = torch.where(hits, score, torch.full_like(score, -1.0))
-    depth = torch.where(hits, height_map / dot.clamp_min(MIN_RAY_DOT), torch.zeros_like(height_map))
-    return depth.float(), score
+    return _depth_of(height_map, dot, hits).float(), score
+
+
+def _scores_below_horizon(sweep: PlaneSweep, grid: tuple, planes: torch.Tensor, normals: torch.Tensor,
+                          hits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``sweep._scores`` of the ground planes [B, D] on ``grid`` (see working_inputs), swept only from the first
+    row with a ray that ``hits`` [B, h, w] them, less half a window (so that every window there is whole): an
+    upright camera's horizon is a row, and above it no pixel has a ground hypothesis (outdoors about half the
+    image). The rows above get -1."""
+    rows_hit = hits.any(2).any(0).nonzero()
+    first_row = max(0, int(rows_hit[0]) - sweep.config.patch_size // 2) if len(rows_hit) else 0
+    return sweep._scores(*grid, planes, normals=normals, first_row=first_row)
+
+
+def _depth_of(height: torch.Tensor, dot: torch.Tensor, hits: torch.Tensor) -> torch.Tensor:
+    """[B, h, w] z-depth of the ground planes at ``height`` (0 where the ray misses them): c / (n . r)."""
+    return torch.where(hits, height / dot.clamp_min(MIN_RAY_DOT), torch.zeros_like(height))

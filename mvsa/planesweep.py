@@ -195,15 +195,18 @@ class PlaneSweep:
         src_KR_t: tuple[torch.Tensor, torch.Tensor],  # [B, M, 3, 3], [B, M, 3], float64
         planes: torch.Tensor,  # [B, D]
         normals: torch.Tensor | None = None,  # [B, 3] unit plane normals in the reference camera frame
+        first_row: int = 0,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Aggregated NCC [B, D, h, w] of every plane, one plane at a time: the buffers are a few [M, h, w] arrays
         reused for every plane (a chunk of planes at once cost GBs of fresh pages per chunk). ``planes``: the
         fronto-parallel planes' depths, or with ``normals`` the planes ``normal . X = planes[d]`` (see
         ``_plane_warps``). With ``mean_weight`` the scores include the window-mean term (they rank the planes), and
-        the second tensor is the same sources' NCC without it; else None."""
+        the second tensor is the same sources' NCC without it; else None. Rows above ``first_row`` are not swept
+        (score -1, as where no source sees the point; the ground sweep's rows above the horizon)."""
         cfg = self.config
         batch, num_src = src_grey.shape[:2]
         height, width = ref_grey.shape[-2:]
+        src_hw = tuple(src_grey.shape[-2:])  # the same grid, or the reference is a crop of it
         num_planes = planes.shape[1]
         top_k = min(cfg.top_k, num_src)
         size = cfg.patch_size
@@ -219,6 +222,13 @@ class PlaneSweep:
                 mean_weights = mean_weights * cfg.mean_contrast / (cfg.mean_contrast + var_r)
         var_r = var_r + cfg.variance_eps
         inv_count = 1.0 / count
+        if first_row > 0:  # the rows from first_row on, with the full grid's window statistics
+            ref_grey, mean_r, var_r, inv_count = (ref_grey[..., first_row:, :], mean_r[:, first_row:],
+                                                  var_r[:, first_row:], inv_count[first_row:])
+            mean_weights = None if mean_weights is None else mean_weights[:, first_row:]
+            K_w = K_w.clone()
+            K_w[:, 1, 2] -= first_row  # +0.5 pixel centres: row i of the crop is row i + first_row
+            height -= first_row
 
         scores = torch.empty(batch, num_planes, height, width)
         plain = torch.empty(batch, num_planes, height, width) if cfg.mean_weight > 0 else None
@@ -228,18 +238,19 @@ class PlaneSweep:
         if kernel is not None:
             for b in range(batch):
                 cols, rows, _, _ = _plane_warps(K_w[b], src_KR_t[0][b], src_KR_t[1][b], planes[b], height, width,
-                                                grid_units=False, normal=None if normals is None else normals[b])
+                                                grid_units=False, normal=None if normals is None else normals[b],
+                                                src_hw=src_hw)
                 kernel(src_grey[b, :, 0].contiguous().numpy(), ref_grey[b, 0].contiguous().numpy(),
                        mean_r[b].double().numpy(), var_r[b].double().numpy(), inv_count.double().numpy(),
                        cols.numpy(), rows.numpy(), top_k, size, cfg.variance_eps, _numba_threads(), scores[b].numpy(),
                        cfg.min_seen, (mean_weights[b].double() if plain is not None else torch.empty(0, 0)).numpy(),
                        cfg.mean_tolerance, (plain[b] if plain is not None else torch.empty(0, 0, 0)).numpy())
-            return scores, plain
+            return _rows_from(first_row, scores, plain)
         buffers = SweepBuffers(num_src, height, width, top_k)
         for b in range(batch):
             cols, rows, in_front, inside = _plane_warps(
                 K_w[b], src_KR_t[0][b], src_KR_t[1][b], planes[b], height, width,
-                normal=None if normals is None else normals[b])
+                normal=None if normals is None else normals[b], src_hw=src_hw)
             src = src_grey[b].contiguous()  # [M, 1, h, w]
             ref = ref_grey[b, 0]  # [h, w]
             for d in range(num_planes):
@@ -250,7 +261,7 @@ class PlaneSweep:
                     mean_top_k(ncc, top_k, scores[b, d], buffers, cfg.min_seen)
                 else:
                     mean_top_k_with_terms(ncc, buffers.sums[0], top_k, scores[b, d], plain[b, d], cfg.min_seen)
-        return scores, plain
+        return _rows_from(first_row, scores, plain)
 
     def _plane_ncc(self, src, ref, mean_r, var_r, inv_count, cols, rows, in_front: bool, inside: bool,
                    buf: "SweepBuffers", mean_weights: torch.Tensor | None = None) -> torch.Tensor:
@@ -431,6 +442,13 @@ class PlaneSweep:
         return MVSAPrediction(depth=depth, sky=None, depth_ranges=depth_ranges, outputs=outputs)
 
 
+def _rows_from(first_row: int, *scores: torch.Tensor | None) -> tuple[torch.Tensor | None, ...]:
+    """Scores [B, D, h - first_row, w] of the rows from ``first_row`` on, padded back to [B, D, h, w] with -1."""
+    if first_row == 0:
+        return scores
+    return tuple(None if x is None else F.pad(x, (0, 0, first_row, 0), value=-1.0) for x in scores)
+
+
 def working_inputs(
     ref_image: torch.Tensor,  # [B, 3, H, W] float in [0, 1]
     src_images: torch.Tensor,  # [B, M, 3, H, W]
@@ -475,11 +493,13 @@ def _plane_warps(
     width: int,
     grid_units: bool = True,
     normal: torch.Tensor | None = None,  # [3] unit normal in the reference camera frame (None: fronto-parallel)
+    src_hw: tuple[int, int] | None = None,  # the sources' grid (None: the reference's, (height, width))
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """The plane-induced mapping p_src ~ K_src (d R ray + t) of every plane and source, split into a
     column part [D, M, 3, w] and a row part [D, M, 3, h] (float32) whose sum at (row, column) is the
-    homogeneous source pixel, x and y scaled by 2/w, 2/h so that x/z - 1, y/z - 1 are grid_sample
-    coordinates: a ray is affine in the pixel centre (K^-1 [u, v, 1]), so no [h, w] arrays are needed.
+    homogeneous source pixel, x and y scaled by 2 / the source grid's width and height so that x/z - 1, y/z - 1
+    are grid_sample coordinates: a ray is affine in the pixel centre (K^-1 [u, v, 1]), so no [h, w] arrays are
+    needed. A reference grid other than the sources' (a crop, with K_w's principal point moved) is fine.
 
     Also, per plane, whether every pixel's plane point is certainly in front of every source
     (z > 1e-6, checked at the image corners: z is affine in (u, v)) and, if so, whether every pixel
@@ -493,7 +513,8 @@ def _plane_warps(
     f64 = torch.float64
     H = KR.to(f64) @ torch.linalg.inv(K_w.to(f64))  # [M, 3, 3]: p = d H [u, v, 1] + Kt
     d = planes.to(f64).view(-1, 1, 1, 1)  # [D, 1, 1, 1]
-    scale = torch.tensor([2.0 / width, 2.0 / height, 1.0], dtype=f64).view(1, 1, 3, 1)
+    src_h, src_w = src_hw or (height, width)
+    scale = torch.tensor([2.0 / src_w, 2.0 / src_h, 1.0], dtype=f64).view(1, 1, 3, 1)
     u = torch.arange(width, dtype=f64) + 0.5  # pixel centres
     v = torch.arange(height, dtype=f64) + 0.5
     cols = d * H[None, :, :, 0:1] * u * scale  # [D, M, 3, w]

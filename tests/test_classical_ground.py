@@ -137,3 +137,33 @@ def test_ground_sweep_narrows_its_range_on_a_coarser_grid(road):
                                 batch[4], batch[5], down, (torch.tensor([1.0]), torch.tensor([200.0])))
     assert depth.shape == score.shape == (1, H, W)
     assert _tau(depth[0].double(), truth, ground) > 0.45
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_ground_scores_skip_the_rows_above_the_horizon(road, backend):
+    """Only the rows from the horizon on (less half a window) are swept; there the scores are the full grid's."""
+    from mvsa.classical_ground import _scores_below_horizon
+    from mvsa.camera import camera_rays
+    from mvsa.planesweep import pass_grids
+
+    pytest.importorskip("numba") if backend == "numba" else None
+    K, poses, images, truth, ground = road
+    config = PlaneSweepConfig(top_k=2, max_working_pixels=W * H, backend=backend, mean_weight=0.6)
+    sweep = PlaneSweep(config)
+    batch = PlaneSweep._batch_inputs(images[0], images[1:], K, poses[0], poses[1:], None)
+    grid = pass_grids(batch[0].float() / 255.0, batch[1].float() / 255.0, batch[2], batch[3], batch[4], batch[5],
+                      config, 0)[0]
+    down = ground_normal(torch.from_numpy(poses))
+    normals = torch.einsum("bij,i->bj", batch[4][:, :3, :3], down)
+    hits = torch.einsum("bhwc,bc->bhw", camera_rays(grid[2], H, W), normals) > 0.02
+    first = int(hits.any(2).any(0).nonzero()[0])
+    assert 10 < first < H - 10  # the horizon is inside the image: there is something to skip
+    planes = torch.linspace(0.8, 3.0, 16, dtype=torch.float64)[None]
+    ranking, plain = _scores_below_horizon(sweep, grid, planes, normals, hits)
+    full_ranking, full_plain = sweep._scores(*grid, planes, normals=normals)
+    assert ranking.shape == full_ranking.shape and plain.shape == full_plain.shape
+    # the source windows' running sums start at another row: float rounding only
+    assert torch.allclose(ranking[..., first:, :], full_ranking[..., first:, :], atol=1e-5)
+    assert torch.allclose(plain[..., first:, :], full_plain[..., first:, :], atol=1e-5)
+    skipped = first - config.patch_size // 2
+    assert bool((ranking[..., :skipped, :] == -1).all()) and bool((plain[..., :skipped, :] == -1).all())
