@@ -108,11 +108,17 @@ def fit_planes(
     if len(x) > max_scored:
         keep = torch.randperm(len(x), generator=generator, device="cpu")[:max_scored].to(device)
         scored = scored[keep]
-    residual = (rows[scored, None, :] * theta_h[group[scored]]).sum(-1) - 1.0  # [n, H] relative
-    votes = (residual.abs() < threshold).to(f64)
-    if behind_weight > 0:  # the plane point is nearer than the seed: the plane would hide the seed
-        votes = votes - behind_weight * (residual > behind_factor * threshold).to(f64)
-    support_h = torch.zeros(groups, hypotheses, dtype=f64, device=device).index_add_(0, group[scored], votes)
+    support_h = torch.zeros(groups, hypotheses, dtype=f64, device=device)
+    kernel = _support_kernel() if device.type == "cpu" else None
+    if kernel is not None:  # the same votes without the [n, H, k] temporaries (mvsa.classical_planes_fused)
+        kernel(rows[scored].contiguous().numpy(), group[scored].contiguous().numpy(), theta_h.contiguous().numpy(),
+               float(threshold), float(behind_weight), float(behind_factor), support_h.numpy())
+    else:
+        residual = (rows[scored, None, :] * theta_h[group[scored]]).sum(-1) - 1.0  # [n, H] relative
+        votes = (residual.abs() < threshold).to(f64)
+        if behind_weight > 0:  # the plane point is nearer than the seed: the plane would hide the seed
+            votes = votes - behind_weight * (residual > behind_factor * threshold).to(f64)
+        support_h.index_add_(0, group[scored], votes)
     support_h = torch.where(ok, support_h, torch.full_like(support_h, -1.0))
     best = support_h.argmax(1)  # [G]
     theta = theta_h[torch.arange(groups, device=device), best]  # [G, 3]
@@ -132,6 +138,25 @@ def fit_planes(
     support = torch.where(support >= min_points, support, torch.zeros_like(support))
     inlier = inlier & (support[group] > 0)
     return PlaneFit(theta=theta @ basis.T, support=support, inlier=inlier)
+
+
+_KERNEL: list = []
+
+
+def _support_kernel():
+    """mvsa.classical_planes_fused.ransac_support where numba imports and compiles here, else None."""
+    if not _KERNEL:
+        try:
+            import numpy as np
+
+            from mvsa.classical_planes_fused import ransac_support
+
+            ransac_support(np.ones((1, 3)), np.zeros(1, np.int64), np.ones((1, 1, 3)), 0.01, 0.0, 3.0,
+                           np.zeros((1, 1)))  # compiles (or loads the cache) once
+            _KERNEL.append(ransac_support)
+        except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch path
+            _KERNEL.append(None)
+    return _KERNEL[0]
 
 
 def segment_planes(

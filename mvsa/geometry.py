@@ -253,12 +253,16 @@ def reproject_depth(
 
 
 def sample_image(
-    image: torch.Tensor, uv: torch.Tensor, mode: Literal["bilinear", "nearest"] = "bilinear"
+    image: torch.Tensor,
+    uv: torch.Tensor,
+    mode: Literal["bilinear", "nearest"] = "bilinear",
+    padding: Literal["zeros", "border"] = "zeros",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Sample ``image`` [B, C, H, W] (or a map [B, H, W]) at +0.5 pixel coordinates ``uv`` [B, h, w, 2].
 
     Returns ``(values [B, C, h, w] (or [B, h, w]), inside [B, h, w])`` where ``inside`` marks
-    coordinates within the image (``0 <= u <= W``, ``0 <= v <= H``); outside values are 0.
+    coordinates within the image (``0 <= u <= W``, ``0 <= v <= H``); outside values are 0, or with
+    ``padding="border"`` the nearest edge pixel's (then the outer half pixel is not blended with 0 either).
     """
     squeeze = image.dim() == 3
     if squeeze:
@@ -267,7 +271,7 @@ def sample_image(
     scale = torch.tensor([2.0 / width, 2.0 / height], dtype=uv.dtype, device=uv.device)
     grid = uv * scale - 1.0  # align_corners=False maps pixel edges to -1 / +1
     values = F.grid_sample(
-        image, grid.to(image.dtype), mode=mode, padding_mode="zeros", align_corners=False
+        image, grid.to(image.dtype), mode=mode, padding_mode=padding, align_corners=False
     )
     inside = (
         (uv[..., 0] >= 0) & (uv[..., 0] <= width) & (uv[..., 1] >= 0) & (uv[..., 1] <= height)

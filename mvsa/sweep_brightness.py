@@ -10,9 +10,9 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 
 from mvsa.camera import camera_rays
+from mvsa.geometry import sample_image
 
 
 def unambiguous_matches(
@@ -48,11 +48,9 @@ def brightness_gains(
     p = torch.einsum("bmij,bhwj->bmhwi", KR, points) + Kt[:, :, None, None, :]  # [B, M, h, w, 3]
     z = p[..., 2]
     front = z > 1e-6
-    uv = p[..., :2] / torch.where(front, z, torch.ones_like(z)).unsqueeze(-1)
-    inside = front & (uv[..., 0] >= 0) & (uv[..., 0] <= w) & (uv[..., 1] >= 0) & (uv[..., 1] <= h)
-    norm = torch.tensor([2.0 / w, 2.0 / h], dtype=uv.dtype)
-    sampled = F.grid_sample(src_grey.flatten(0, 1), (uv * norm - 1.0).flatten(0, 1).float().clamp(-2, 2),
-                            mode="bilinear", padding_mode="border", align_corners=False).view(batch, num_src, h, w)
+    uv = p[..., :2] / torch.where(front, z, torch.ones_like(z)).unsqueeze(-1)  # [B, M, h, w, 2] +0.5 pixels
+    sampled, inside = sample_image(src_grey.flatten(0, 1), uv.flatten(0, 1), padding="border")  # [B * M, 1, h, w]
+    sampled, inside = sampled.view(batch, num_src, h, w), front & inside.view(batch, num_src, h, w)
     ref = ref_grey[:, 0].unsqueeze(1)  # [B, 1, h, w]
     usable = inside & (depth > 0).unsqueeze(1) & reliable.unsqueeze(1) & (ref > 0.02) & (sampled > 0.02)
     ratio = torch.where(usable, sampled / ref.clamp_min(0.02), torch.full_like(sampled, torch.nan))

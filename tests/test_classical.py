@@ -114,6 +114,39 @@ def test_ransac_free_space_prefers_the_plane_nothing_is_behind():
     assert int(free.support[0]) == 120 and not free.inlier[:180].any()
 
 
+@pytest.mark.parametrize("basis", [None, "horizontal"])
+def test_ransac_votes_of_the_numba_kernel_are_the_pytorch_ones(monkeypatch, basis):
+    """fit_planes counts its hypotheses' votes in mvsa.classical_planes_fused on CPU tensors: the same residuals in
+    the same order, so the same planes, supports and inliers as the PyTorch path (many groups, noise, outliers,
+    the free-space votes, more points than are scored)."""
+    pytest.importorskip("numba")
+    import mvsa.classical_planes as planes_module
+
+    g = torch.Generator().manual_seed(5)
+    n, groups = 30000, 40
+    group = torch.randint(0, groups, (n,), generator=g)
+    x, y = torch.rand(n, generator=g, dtype=torch.float64) - 0.5, torch.rand(n, generator=g, dtype=torch.float64) - 0.5
+    down = torch.tensor([[0.0], [0.8], [0.6]], dtype=torch.float64) if basis else None
+    theta = torch.rand(groups, 3, generator=g, dtype=torch.float64) * torch.tensor([0.2, 0.2, 0.5]) + torch.tensor(
+        [-0.1, -0.1, 0.3])
+    if basis:  # horizontal planes: theta = t down
+        theta = (0.3 + 0.5 * torch.rand(groups, 1, generator=g, dtype=torch.float64)) * down.T
+    rho = (theta[group] * torch.stack((x, y, torch.ones_like(x)), 1)).sum(1)
+    rho = rho * (1 + 0.004 * torch.randn(n, generator=g, dtype=torch.float64))
+    rho[::4] *= 1.0 + torch.rand(len(rho[::4]), generator=g, dtype=torch.float64)  # 25 % outliers, in front
+    assert planes_module._support_kernel() is not None
+    fits = []
+    for kernel in ("numba", "torch"):
+        if kernel == "torch":
+            monkeypatch.setattr(planes_module, "_KERNEL", [None])
+        fits.append(fit_planes(group, x, y, rho, groups, generator=torch.Generator().manual_seed(0), behind_weight=0.25,
+                               basis=down))
+    numba_fit, torch_fit = fits
+    assert int(numba_fit.support.sum()) > 0.3 * n
+    assert torch.equal(numba_fit.support, torch_fit.support) and torch.equal(numba_fit.inlier, torch_fit.inlier)
+    assert torch.equal(numba_fit.theta, torch_fit.theta)
+
+
 def _line_on_plane(pose, normal_world, offset, start, direction, n, g):
     """Camera-frame (x, y, rho) of ``n`` points along a 3-D line on the plane ``normal . X = offset`` (world),
     with 1 % depth noise: what an edge-bound face's seeds are when a single edge of it is conditioned."""

@@ -539,3 +539,18 @@ def test_look_at_is_an_opencv_camera_facing_its_target(eye, target, up):
     np.testing.assert_allclose(cam_target[:2], 0.0, atol=1e-12)
     if abs(np.dot(R[:, 2], up)) < 0.999:
         assert np.dot(R[:, 1], up) < 0  # image y (down) points against world up
+
+
+def test_sample_image_reads_pixel_centres_and_pads_with_zeros_or_the_border():
+    from mvsa.geometry import sample_image
+
+    image = torch.arange(12, dtype=torch.float32).view(1, 1, 3, 4) + 1.0  # [1, 1, H=3, W=4]
+    uv = torch.tensor([[[[0.5, 0.5], [3.5, 2.5], [2.0, 1.5], [0.25, 1.5], [4.0, 3.0], [4.5, 1.5]]]])  # [1, 1, 6, 2]
+    zeros, inside = sample_image(image, uv)
+    border, inside_b = sample_image(image, uv, padding="border")
+    # centres are the pixels, +0.5 convention; halfway between two centres is their mean
+    near = lambda values, expected: values[0, 0, 0].tolist() == pytest.approx(expected, abs=1e-5)  # noqa: E731
+    # the outer half pixel (u = 0.25): blended with 0, or the edge pixel itself; beyond the image: 0 or the edge
+    assert near(zeros, [1.0, 12.0, 6.5, 0.75 * 5.0, 0.25 * 12.0, 0.0])
+    assert near(border, [1.0, 12.0, 6.5, 5.0, 12.0, 8.0])
+    assert inside.tolist() == inside_b.tolist() == [[[True, True, True, True, True, False]]]
