@@ -4,6 +4,10 @@ PyTorch scores every hypothesis of a point's group on every point at once: a gat
 [n, H, k] and a product of the same size (55 MB of float64 for 24 000 points and 96 hypotheses, a few hundred
 times per capture view). This walks the points once per hypothesis and adds the votes in place: the same
 residuals in the same order of operations, so the same supports.
+
+Serial on purpose. With ``parallel=True`` (numba's threads taking the hypotheses) a whole outdoor/full precompute
+took about 1 CPU-s more per frame, side by side (5.3-5.4 against 4.3 user s/frame), most likely in the hand-over
+between numba's and PyTorch's thread pools, while the serial kernel takes ~10 ms a call.
 """
 
 from __future__ import annotations
@@ -12,7 +16,7 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True, nogil=True, parallel=True)
+@nb.njit(cache=True, nogil=True)
 def ransac_support(
     rows: np.ndarray,  # [n, k] float64 the scored points' rows (rows . t = 1 on the plane)
     group: np.ndarray,  # [n] int64 their groups
@@ -25,7 +29,7 @@ def ransac_support(
     num_points, k = rows.shape
     hypotheses = theta.shape[1]
     behind = behind_factor * threshold
-    for h in nb.prange(hypotheses):  # each thread owns whole columns of out
+    for h in range(hypotheses):
         for i in range(num_points):
             g = group[i]
             residual = rows[i, 0] * theta[g, h, 0]
