@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from mvsa.planesweep import PlaneSweepInputError
+from mvsa.numba_kernels import compiled_or_none
 
 __all__ = ["PlaneFit", "fit_planes", "oriented_bases", "plane_inverse_depth", "segment_planes", "segment_points"]
 
@@ -140,23 +141,15 @@ def fit_planes(
     return PlaneFit(theta=theta @ basis.T, support=support, inlier=inlier)
 
 
-_KERNEL: list = []
-
-
+@compiled_or_none
 def _support_kernel():
     """mvsa.classical_planes_fused.ransac_support where numba imports and compiles here, else None."""
-    if not _KERNEL:
-        try:
-            import numpy as np
+    import numpy as np
 
-            from mvsa.classical_planes_fused import ransac_support
+    from mvsa.classical_planes_fused import ransac_support
 
-            ransac_support(np.ones((1, 3)), np.zeros(1, np.int64), np.ones((1, 1, 3)), 0.01, 0.0, 3.0,
-                           np.zeros((1, 1)))  # compiles (or loads the cache) once
-            _KERNEL.append(ransac_support)
-        except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch path
-            _KERNEL.append(None)
-    return _KERNEL[0]
+    ransac_support(np.ones((1, 3)), np.zeros(1, np.int64), np.ones((1, 1, 3)), 0.01, 0.0, 3.0, np.zeros((1, 1)))
+    return ransac_support
 
 
 def segment_planes(

@@ -13,6 +13,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from mvsa.numba_kernels import compiled_or_none
+
 __all__ = ["neighbour_links", "connected_components", "propagate_labels", "relabel_small", "split_flat_segments"]
 
 
@@ -68,24 +70,18 @@ def _neighbour_min(labels: torch.Tensor, right: torch.Tensor, down: torch.Tensor
     return torch.minimum(out, torch.cat((fill, from_up), 0))
 
 
-_FUSED: list = []
-
-
+@compiled_or_none
 def _fused_kernels():
-    """(components, grow_labels) of mvsa.classical_fused when numba imports and compiles here, else None."""
-    if not _FUSED:
-        try:
-            import numpy as np
+    """(components, grow_labels) of mvsa.classical_fused when numba imports and compiles here, else None (the
+    PyTorch rounds)."""
+    import numpy as np
 
-            from mvsa.classical_fused import components, grow_labels
+    from mvsa.classical_fused import components, grow_labels
 
-            links = np.ones((2, 1), np.bool_)
-            components(links, links.T.copy(), np.empty((2, 2), np.int64))  # compiles (or loads the cache) once
-            grow_labels(np.array([[0, -1]], np.int64), np.zeros((1, 2), np.int64), 4)
-            _FUSED.append((components, grow_labels))
-        except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch rounds
-            _FUSED.append(None)
-    return _FUSED[0]
+    links = np.ones((2, 1), np.bool_)
+    components(links, links.T.copy(), np.empty((2, 2), np.int64))
+    grow_labels(np.array([[0, -1]], np.int64), np.zeros((1, 2), np.int64), 4)
+    return components, grow_labels
 
 
 def _use_fused(backend: str, *tensors: torch.Tensor):

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from mvsa.camera import camera_rays
 from mvsa.geometry import sample_image
+from mvsa.numba_kernels import compiled_or_none
 
 __all__ = ["candidate_table", "colour_cost", "depth_warp", "segment_costs", "select_depth", "source_costs",
            "visible_source_costs"]
@@ -161,26 +162,19 @@ def visible_source_costs(image: torch.Tensor, src_images: torch.Tensor, warp: tu
     return torch.stack(costs), agree, against, hidden_all
 
 
-_FUSED: list = []
-
-
+@compiled_or_none
 def _fused_costs():
     """mvsa.classical_fused.visible_costs when numba imports and compiles here, else None."""
-    if not _FUSED:
-        try:
-            import numpy as np
+    import numpy as np
 
-            from mvsa.classical_fused import visible_costs
+    from mvsa.classical_fused import visible_costs
 
-            f32 = np.float32
-            visible_costs(np.zeros((3, 1, 1), f32), np.zeros((1, 3, 1, 1), f32), np.ones((1, 1, 1, 3), f32),
-                          np.zeros((1, 3), f32), np.ones((1, 1, 1), f32), np.zeros((1, 1, 1), f32), True, 0.08, 0.03, 0.5,
-                          np.empty((1, 1, 1, 1), f32), np.empty((1, 1, 1), np.int32), np.empty((1, 1, 1), np.int32),
-                          np.empty((1, 1, 1), np.bool_))  # compiles (or loads the cache) once
-            _FUSED.append(visible_costs)
-        except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch path
-            _FUSED.append(None)
-    return _FUSED[0]
+    f32 = np.float32
+    visible_costs(np.zeros((3, 1, 1), f32), np.zeros((1, 3, 1, 1), f32), np.ones((1, 1, 1, 3), f32),
+                  np.zeros((1, 3), f32), np.ones((1, 1, 1), f32), np.zeros((1, 1, 1), f32), True, 0.08, 0.03, 0.5,
+                  np.empty((1, 1, 1, 1), f32), np.empty((1, 1, 1), np.int32), np.empty((1, 1, 1), np.int32),
+                  np.empty((1, 1, 1), np.bool_))
+    return visible_costs
 
 
 def _visible_costs_numba(kernel, image, src_images, warp, depths, truncation, src_depths, rel_tol, far_ratio):

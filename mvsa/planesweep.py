@@ -37,6 +37,7 @@ from mvsa.camera import resize_intrinsics
 from mvsa.config import MVSAInputError
 from mvsa.depth_range import depth_planes, heuristic_depth_range, refine_depth_range
 from mvsa.inputs import images_channels_first
+from mvsa.numba_kernels import compiled_or_none
 from mvsa.prediction import MVSAPrediction
 from mvsa.planesweep_topk import SweepBuffers, mean_top_k, mean_top_k_with_terms
 from mvsa.sweep_brightness import brightness_gains, unambiguous_matches, with_gains
@@ -540,9 +541,6 @@ def _plane_warps(
     return cols.float().contiguous(), rows.float().contiguous(), in_front, inside
 
 
-_FUSED: list = []
-
-
 def _numba_threads() -> int:
     """As many numba threads as torch uses (set_num_threads / OMP_NUM_THREADS), at most numba's pool."""
     import numba
@@ -552,19 +550,15 @@ def _numba_threads() -> int:
     return threads
 
 
+@compiled_or_none
 def _fused_kernel():
     """The numba kernel (mvsa.planesweep_fused) when numba imports and compiles here, else None."""
-    if not _FUSED:
-        try:
-            import numpy as np
+    import numpy as np
 
-            from mvsa.planesweep_fused import sweep_scores
+    from mvsa.planesweep_fused import sweep_scores
 
-            ones = np.ones((8, 8))  # compiles (or loads the cache) once, here
-            sweep_scores(np.zeros((1, 8, 8), np.float32), np.zeros((8, 8), np.float32), ones, ones, ones,
-                         np.ones((1, 1, 3, 8)), np.ones((1, 1, 3, 8)), 1, 3, 1e-4, 1, np.empty((1, 8, 8), np.float32),
-                         0, np.empty((0, 0)), 1.0, np.empty((0, 0, 0), np.float32))
-        except Exception:  # no numba, no LLVM target for this CPU, a failed compile: the PyTorch path
-            sweep_scores = None
-        _FUSED.append(sweep_scores)
-    return _FUSED[0]
+    ones = np.ones((8, 8))
+    sweep_scores(np.zeros((1, 8, 8), np.float32), np.zeros((8, 8), np.float32), ones, ones, ones,
+                 np.ones((1, 1, 3, 8)), np.ones((1, 1, 3, 8)), 1, 3, 1e-4, 1, np.empty((1, 8, 8), np.float32),
+                 0, np.empty((0, 0)), 1.0, np.empty((0, 0, 0), np.float32))
+    return sweep_scores

@@ -138,7 +138,7 @@ def test_ransac_votes_of_the_numba_kernel_are_the_pytorch_ones(monkeypatch, basi
     fits = []
     for kernel in ("numba", "torch"):
         if kernel == "torch":
-            monkeypatch.setattr(planes_module, "_KERNEL", [None])
+            monkeypatch.setattr(planes_module, "_support_kernel", lambda: None)
         fits.append(fit_planes(group, x, y, rho, groups, generator=torch.Generator().manual_seed(0), behind_weight=0.25,
                                basis=down))
     numba_fit, torch_fit = fits
